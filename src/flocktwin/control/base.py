@@ -1,0 +1,78 @@
+"""The controller contract that flocktwin benchmarks.
+
+A controller is a class with ``reset(context)`` and ``step(t_s, y) -> u``:
+
+- ``t_s``: seconds since placement; ``y``: the latest measurements by name (NaN where a
+  sensor gave no sample), exactly as listed in ``context.spec.measurements``;
+- it returns inputs by name (``context.spec.inputs``); names left out keep their last
+  command. Values outside the limits are clipped by the plant and counted.
+
+``control_interval_s`` says how often the simulator calls ``step``. Select your own with
+``flocktwin simulate --controller package.module:Class``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from flocktwin.config.models import EquipmentConfig, FlockConfig, GeometryConfig, WelfareConfig
+from flocktwin.testbed.interface import InterfaceSpec
+
+
+class ControllerError(ValueError):
+    """A controller could not be found, built, or returned an invalid command."""
+
+
+@dataclass(frozen=True)
+class ControllerContext:
+    """What a controller may know besides its measurements: the contract and the house's
+    design data (what an integrator reads off the blueprints and equipment sheets)."""
+
+    spec: InterfaceSpec
+    geometry: GeometryConfig
+    equipment: EquipmentConfig
+    flock: FlockConfig
+    welfare: WelfareConfig
+
+
+class Controller(ABC):
+    """Base class for controllers; see the module docstring for the contract."""
+
+    control_interval_s: float = 60.0
+
+    def reset(self, context: ControllerContext) -> None:  # noqa: B027 - optional hook
+        """Called once before the first step."""
+
+    @abstractmethod
+    def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
+        """Return the inputs to apply now."""
+
+
+BUILTIN = {
+    "rbc": "flocktwin.control.rbc:ReferenceRBC",
+    "curve": "flocktwin.control.curve:CurveController",
+}
+
+
+def load_controller(ref: str) -> Controller:
+    """Build a controller from a built-in name (``rbc``) or ``package.module:Class``."""
+    target = BUILTIN.get(ref, ref)
+    if ":" not in target:
+        raise ControllerError(
+            f"controller {ref!r}: use a built-in name ({', '.join(BUILTIN)}) or 'package.module:Class'"
+        )
+    mod_name, cls_name = target.split(":", 1)
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ControllerError(f"controller {ref!r}: cannot import module {mod_name!r}: {exc}") from exc
+    cls = getattr(mod, cls_name, None)
+    if cls is None:
+        raise ControllerError(f"controller {ref!r}: module {mod_name!r} has no {cls_name!r}")
+    obj = cls()
+    if not callable(getattr(obj, "step", None)):
+        raise ControllerError(f"controller {ref!r}: {cls_name} has no step(t_s, y) method")
+    return obj

@@ -1,0 +1,131 @@
+"""A commercial-style curve controller, as US broiler farms run today.
+
+What it does, as a Rotem/Chore-Time class controller would be set up (Aviagen 2018
+Environmental Management; Czarick & Fairchild, UGA Poultry Housing Tips):
+
+- setpoint curve by growth day (the Ross whole-house brooding table);
+- minimum ventilation on a 5-min timer, the on-time sized by expected bird weight from
+  Aviagen's minimum-ventilation rates (m³/h per bird);
+- staged side-wall fans above setpoint with hysteresis, then tunnel ventilation with
+  entry and exit on temperature;
+- in tunnel mode the fan stage is chosen on the *felt* temperature, with a wind-chill
+  estimate from the tunnel air speed and the bird age;
+- two-stage heat (brooders, then forced-air) with hysteresis;
+- pads in tunnel mode above a temperature, cut off at high RH.
+
+It sees only the benchmark contract; bird weight is the expected weight for the age.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from flocktwin.control.base import Controller, ControllerContext
+
+# Ross 308 target temperature (handbook, whole-house brooding) by day
+_SP_DAYS = np.array([0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 70], dtype=float)
+_SP_C = np.array([30, 28, 27, 26, 25, 24, 23, 22, 21, 20, 20], dtype=float)
+# Ross 308 as-hatched body weight [kg] by week
+_BW_DAYS = np.arange(0, 57, 7, dtype=float)
+_BW_KG = np.array([0.044, 0.213, 0.533, 1.012, 1.616, 2.296, 2.998, 3.681, 4.318])
+# Aviagen (2018) minimum ventilation, m³/h per bird, by body weight [kg]
+_MV_KG = np.array([0.05, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0])
+_MV_RATE = np.array([0.080, 0.514, 0.864, 1.171, 1.453, 1.72, 1.969, 2.444])
+_CHILL_DAYS = np.array([0, 7, 14, 21, 28, 35, 42, 49, 70], dtype=float)
+_CHILL = np.array([8.0, 7.0, 6.0, 4.5, 3.5, 3.3, 3.0, 2.5, 2.5])
+
+
+class CurveController(Controller):
+    control_interval_s = 10.0
+
+    def __init__(self, timer_cycle_s: float = 300.0) -> None:
+        self.timer_cycle_s = timer_cycle_s
+        self.tunnel = False
+        self.fan_stage = 0  # extra side-wall fans above minimum ventilation
+        self.heat_stage = 0
+        self.pad_on = False
+        self.tunnel_stage = 0
+
+    def reset(self, context: ControllerContext) -> None:
+        eq = context.equipment
+        self.n_sw = max(eq.sidewall_fans.count, 1)
+        self.q_sw = 0.8 * eq.sidewall_fans.free_air_flow_m3_s  # at ~20 Pa
+        self.n_tu = max(eq.tunnel_fans.count, 1)
+        self.q_tu = 0.8 * eq.tunnel_fans.free_air_flow_m3_s
+        self.area = context.geometry.tunnel_cross_section_m2
+        self.birds = context.flock.birds_placed
+        h = eq.heaters
+        self.heat1 = h.brooder_count * h.brooder_kw if h.brooder_count else 0.5 * h.capacity_kw
+        self.heat2 = h.capacity_kw
+        self.temps = [s.name for s in context.spec.measurements if s.name.startswith("temp_")]
+        self.rhs = [s.name for s in context.spec.measurements if s.name.startswith("rh_")
+                    and s.name != "rh_out"]
+
+    @staticmethod
+    def _mean(y: Mapping[str, float], names: list[str]) -> float:
+        vals = [y[n] for n in names if not math.isnan(y[n])]
+        return sum(vals) / len(vals) if vals else math.nan
+
+    def _chill(self, age: float, v: float) -> float:
+        return 2.0 * float(np.interp(age, _CHILL_DAYS, _CHILL)) / 3.0 * max(v - 0.2, 0.0)
+
+    def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
+        age = t_s / 86400.0
+        sp = float(np.interp(age, _SP_DAYS, _SP_C))
+        temp = self._mean(y, self.temps)
+        rh = self._mean(y, self.rhs)
+        if math.isnan(temp):  # no temperature at all: minimum ventilation, no heat
+            temp = sp
+        # minimum ventilation timer sized by expected bird weight
+        bw = float(np.interp(age, _BW_DAYS, _BW_KG))
+        q_min = float(np.interp(bw, _MV_KG, _MV_RATE)) * self.birds / 3600.0
+        duty = q_min / self.q_sw
+        n_cont = math.floor(duty)
+        on = (t_s % self.timer_cycle_s) < (duty - n_cont) * self.timer_cycle_s
+        n_min = n_cont + (1 if on else 0)
+        # tunnel entry/exit on temperature
+        if not self.tunnel and temp > sp + 5.0 and self.fan_stage >= self.n_sw - 1:
+            self.tunnel = True
+            self.tunnel_stage = max(2, math.ceil(0.5 * self.n_tu))
+        elif self.tunnel and temp < sp + 1.5:
+            self.tunnel = False
+            self.fan_stage = self.n_sw - 2
+            self.pad_on = False
+        if self.tunnel:
+            v = self.tunnel_stage * self.q_tu / self.area
+            felt = temp - self._chill(age, v)
+            if felt > sp + 1.5 and self.tunnel_stage < self.n_tu:
+                self.tunnel_stage += 1
+            elif felt < sp - 0.5 and self.tunnel_stage > 2:
+                self.tunnel_stage -= 1
+            if not self.pad_on and temp > max(sp + 8.0, 29.0) and (math.isnan(rh) or rh < 75.0):
+                self.pad_on = True
+            elif self.pad_on and (temp < max(sp + 6.0, 27.0) or (not math.isnan(rh) and rh > 85.0)):
+                self.pad_on = False
+            return {"fan_sidewall": 0.0, "fan_tunnel": 100.0 * self.tunnel_stage / self.n_tu,
+                    "inlet": 0.0, "heater": 0.0, "pad": 100.0 if self.pad_on else 0.0}
+        # side-wall stages above setpoint, 1 K per stage, 0.5 K hysteresis
+        want = math.floor(temp - sp - 1.0) + 1 if temp > sp + 1.0 else 0
+        if want > self.fan_stage:
+            self.fan_stage = min(want, self.n_sw)
+        elif want < self.fan_stage - 0 and temp < sp + 1.0 + self.fan_stage - 1 - 0.5:
+            self.fan_stage = max(want, 0)
+        # heat: stage 1 below sp-0.5, stage 2 below sp-1.5, off above sp+0.3
+        if temp < sp - 1.5:
+            self.heat_stage = 2
+        elif temp < sp - 0.5:
+            self.heat_stage = max(self.heat_stage, 1)
+        elif temp > sp + 0.3:
+            self.heat_stage = 0
+        elif temp > sp - 0.5 and self.heat_stage == 2:
+            self.heat_stage = 1
+        heater = (0.0, self.heat1, self.heat2)[self.heat_stage]
+        n_on = min(self.n_sw, n_min + self.fan_stage)
+        if heater > 0 and n_on > n_min:  # never heat and ventilate beyond minimum together
+            n_on = n_min
+        inlet = min(100.0, 100.0 * n_on / self.n_sw * 1.2) if n_on else 5.0
+        return {"fan_sidewall": 100.0 * n_on / self.n_sw, "fan_tunnel": 0.0, "inlet": inlet,
+                "heater": heater, "pad": 0.0}

@@ -1,0 +1,1 @@
+"""The study: closed-loop runs on the testbed, output files, plots and reports."""

@@ -1,0 +1,100 @@
+"""Run a controller against the testbed house in closed loop."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from flocktwin.config.models import HouseConfig
+from flocktwin.control.base import Controller, ControllerContext, ControllerError
+from flocktwin.testbed.house import House, make_house
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    house: House
+    kpis: dict[str, float]
+    sensors: pd.DataFrame  # sensor readings at the log interval
+    inputs: pd.DataFrame  # commanded inputs at the log interval
+    wall_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    def timeseries(self) -> pd.DataFrame:
+        truth = self.house.oracle().log().set_index("t_s")
+        truth.columns = [f"true_{c}" for c in truth.columns]
+        df = truth.join(self.sensors, how="left").join(self.inputs, how="left")
+        start = pd.Timestamp(self.house.cfg.scenario.start)
+        df.insert(0, "time", start + pd.to_timedelta(df.index.to_numpy(), unit="s"))
+        return df.reset_index()
+
+
+def controller_context(house: House) -> ControllerContext:
+    c = house.cfg
+    return ControllerContext(spec=house.spec, geometry=c.geometry, equipment=c.equipment,
+                             flock=c.flock, welfare=c.welfare)
+
+
+def run_closed_loop(cfg: HouseConfig, controller: Controller, seed: int | None = None,
+                    progress: Callable[[float], None] | None = None) -> RunResult:
+    """Simulate ``cfg.scenario.days`` under ``controller``; ``progress`` gets the fraction done."""
+    import time
+
+    t_wall = time.perf_counter()
+    house = make_house(cfg, seed)
+    controller.reset(controller_context(house))
+    interval = float(getattr(controller, "control_interval_s", cfg.scenario.control_interval_s))
+    step = cfg.scenario.step_s
+    interval = max(step, round(interval / step) * step)
+    log_dt = cfg.scenario.log_interval_s
+    total = cfg.scenario.days * 86400.0
+    names = [s.name for s in house.spec.measurements]
+    in_names = [s.name for s in house.spec.inputs]
+    sens_rows: list[np.ndarray] = []
+    sens_t: list[np.ndarray] = []
+    in_rows: list[list[float]] = []
+    in_t: list[float] = []
+    y = house.advance({}, step)
+    sens_rows.append(y.values[-1:])
+    sens_t.append(y.t[-1:])
+    last_u = dict.fromkeys(in_names, 0.0)
+    next_log = log_dt
+    next_prog = 0.0
+    while house.t < total - 1e-6:
+        u = controller.step(house.t, y.latest())
+        if not isinstance(u, dict):
+            raise ControllerError(f"controller returned {type(u).__name__}, expected dict")
+        last_u.update({k: float(v) for k, v in u.items() if k in last_u})
+        dt = min(interval, total - house.t)
+        dt = max(step, round(dt / step) * step)
+        y = house.advance(u, dt)
+        # keep sensor samples that fall on the log grid
+        k = np.nonzero(np.abs(np.mod(y.t + 1e-6, log_dt)) < 1e-3)[0]
+        if k.size:
+            sens_rows.append(y.values[k])
+            sens_t.append(y.t[k])
+        while next_log <= house.t + 1e-6:
+            in_t.append(next_log)
+            in_rows.append([last_u[n] for n in in_names])
+            next_log += log_dt
+        if progress is not None and house.t >= next_prog:
+            progress(min(house.t / total, 1.0))
+            next_prog += total / 200.0
+    sensors = pd.DataFrame(np.vstack(sens_rows), columns=[f"meas_{n}" for n in names],
+                           index=pd.Index(np.concatenate(sens_t), name="t_s"))
+    sensors = sensors[~sensors.index.duplicated(keep="last")]
+    inputs = pd.DataFrame(in_rows, columns=[f"u_{n}" for n in in_names],
+                          index=pd.Index(in_t, name="t_s"))
+    res = RunResult(house=house, kpis=house.oracle().kpis(), sensors=sensors, inputs=inputs,
+                    wall_s=time.perf_counter() - t_wall)
+    if house.clip_count:
+        res.notes.append(f"{house.clip_count} input commands were clipped to equipment limits")
+    if any(math.isnan(v) for v in res.kpis.values()):
+        raise RuntimeError(f"KPI computation produced NaN: {res.kpis}")
+    return res
