@@ -89,14 +89,19 @@ class FloorConfig(_Strict):
         1.0, gt=0, le=20, description="Resistance from soil node to the deep ground. [m²·K/W]"
     )
     litter_surface_resistance_s_m: float = Field(
-        300.0, ge=0, le=20_000,
+        300.0,
+        ge=0,
+        le=20_000,
         description="Vapour resistance of the litter surface layer in series with the air film. [s/m]",
     )
     litter_ph: float = Field(8.0, ge=5, le=10, description="Litter pH at placement. [-]")
     litter_ph_per_day: float = Field(0.005, ge=-0.1, le=0.1, description="Litter pH drift per day. [1/d]")
     litter_ph_zone_sd: float = Field(0.15, ge=0, le=1, description="Zone-to-zone pH spread (SD). [-]")
     nh3_mass_transfer_m_h: float = Field(
-        3.5, gt=0, le=100, description="Litter NH3 mass-transfer coefficient at 0.3 m/s (Liu: 1.1-27.6). [m/h]"
+        3.5,
+        gt=0,
+        le=100,
+        description="Litter NH3 mass-transfer coefficient at 0.3 m/s (Liu: 1.1-27.6). [m/h]",
     )
     uric_mineralisation_per_d: float = Field(
         0.25, gt=0, le=10, description="Uric-acid N mineralisation rate at 25 °C, 25 % MC. [1/d]"
@@ -160,7 +165,9 @@ class PadConfig(_Strict):
         0.72, ge=0, le=1, description="Saturation efficiency at the design face velocity. [-]"
     )
     design_face_velocity_m_s: float = Field(1.78, gt=0.2, le=5, description="Design face velocity. [m/s]")
-    pressure_drop_pa: float = Field(12.0, ge=0, le=100, description="Pad pressure drop at design velocity. [Pa]")
+    pressure_drop_pa: float = Field(
+        12.0, ge=0, le=100, description="Pad pressure drop at design velocity. [Pa]"
+    )
     bleed_fraction: float = Field(
         0.2, ge=0, le=2, description="Bleed-off water as a fraction of evaporation. [-]"
     )
@@ -236,12 +243,8 @@ class FaultConfig(_Strict):
     kind: Literal["drift", "stuck", "dropout", "spikes", "nan"]
     start_h: float = Field(ge=0, description="Start, hours after placement. [h]")
     duration_h: float = Field(gt=0, description="Duration. [h]")
-    magnitude: float = Field(
-        0.0, description="drift: unit/h; spikes: spike size [unit]; others unused."
-    )
-    probability: float = Field(
-        0.0, ge=0, le=1, description="spikes, nan: probability per sample. [-]"
-    )
+    magnitude: float = Field(0.0, description="drift: unit/h; spikes: spike size [unit]; others unused.")
+    probability: float = Field(0.0, ge=0, le=1, description="spikes, nan: probability per sample. [-]")
 
 
 class SensorsConfig(_Strict):
@@ -258,12 +261,25 @@ class SensorsConfig(_Strict):
         bias_sd=1.0, bias_max=2.0, noise_sd=0.1, tau_s=8.0, resolution=0.01, range_min=0, range_max=100
     )
     co2: SensorNoise = SensorNoise(
-        bias_sd=20.0, bias_max=50.0, noise_sd=10.0, drift_per_day=1.0, tau_s=60.0, resolution=1.0,
-        range_min=0, range_max=10_000,
+        bias_sd=20.0,
+        bias_max=50.0,
+        noise_sd=10.0,
+        drift_per_day=1.0,
+        tau_s=60.0,
+        resolution=1.0,
+        range_min=0,
+        range_max=10_000,
     )
     nh3: SensorNoise = SensorNoise(
-        bias_sd=0.5, bias_max=1.5, noise_sd=0.3, drift_per_day=0.02, gain_drift_per_day=-0.0007,
-        tau_s=40.0, resolution=0.1, range_min=0, range_max=100,
+        bias_sd=0.5,
+        bias_max=1.5,
+        noise_sd=0.3,
+        drift_per_day=0.02,
+        gain_drift_per_day=-0.0007,
+        tau_s=40.0,
+        resolution=0.1,
+        range_min=0,
+        range_max=100,
     )
     faults: list[FaultConfig] = Field(default_factory=list)
 

@@ -61,8 +61,9 @@ class CurveController(Controller):
         self.heat1 = h.brooder_count * h.brooder_kw if h.brooder_count else 0.5 * h.capacity_kw
         self.heat2 = h.capacity_kw
         self.temps = [s.name for s in context.spec.measurements if s.name.startswith("temp_")]
-        self.rhs = [s.name for s in context.spec.measurements if s.name.startswith("rh_")
-                    and s.name != "rh_out"]
+        self.rhs = [
+            s.name for s in context.spec.measurements if s.name.startswith("rh_") and s.name != "rh_out"
+        ]
 
     @staticmethod
     def _mean(y: Mapping[str, float], names: list[str]) -> float:
@@ -105,8 +106,13 @@ class CurveController(Controller):
                 self.pad_on = True
             elif self.pad_on and (temp < max(sp + 6.0, 27.0) or (not math.isnan(rh) and rh > 85.0)):
                 self.pad_on = False
-            return {"fan_sidewall": 0.0, "fan_tunnel": 100.0 * self.tunnel_stage / self.n_tu,
-                    "inlet": 0.0, "heater": 0.0, "pad": 100.0 if self.pad_on else 0.0}
+            return {
+                "fan_sidewall": 0.0,
+                "fan_tunnel": 100.0 * self.tunnel_stage / self.n_tu,
+                "inlet": 0.0,
+                "heater": 0.0,
+                "pad": 100.0 if self.pad_on else 0.0,
+            }
         # side-wall stages above setpoint, 1 K per stage, 0.5 K hysteresis
         want = math.floor(temp - sp - 1.0) + 1 if temp > sp + 1.0 else 0
         if want > self.fan_stage:
@@ -127,5 +133,10 @@ class CurveController(Controller):
         if heater > 0 and n_on > n_min:  # never heat and ventilate beyond minimum together
             n_on = n_min
         inlet = min(100.0, 100.0 * n_on / self.n_sw * 1.2) if n_on else 5.0
-        return {"fan_sidewall": 100.0 * n_on / self.n_sw, "fan_tunnel": 0.0, "inlet": inlet,
-                "heater": heater, "pad": 0.0}
+        return {
+            "fan_sidewall": 100.0 * n_on / self.n_sw,
+            "fan_tunnel": 0.0,
+            "inlet": inlet,
+            "heater": heater,
+            "pad": 0.0,
+        }

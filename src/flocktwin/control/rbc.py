@@ -34,20 +34,33 @@ class ReferenceRBC(Controller):
     def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
         vals = [y[n] for n in self._temps if not math.isnan(y[n])]
         if not vals:  # all sensors lost: safe default, minimum ventilation and no heat
-            return {"fan_sidewall": self._fan_pct, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0,
-                    "pad": 0.0}
+            return {
+                "fan_sidewall": self._fan_pct,
+                "fan_tunnel": 0.0,
+                "inlet": 50.0,
+                "heater": 0.0,
+                "pad": 0.0,
+            }
         temp = sum(vals) / len(vals)
         f1 = self._fan_pct
         if temp < 20.0:
-            return {"fan_sidewall": f1, "fan_tunnel": 0.0, "inlet": 25.0,
-                    "heater": self._heater_kw, "pad": 0.0}
+            return {
+                "fan_sidewall": f1,
+                "fan_tunnel": 0.0,
+                "inlet": 25.0,
+                "heater": self._heater_kw,
+                "pad": 0.0,
+            }
         if temp <= 25.0:
             return {"fan_sidewall": f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0, "pad": 0.0}
         if temp <= 27.0:
-            return {"fan_sidewall": 2 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0,
-                    "pad": 0.0}
+            return {"fan_sidewall": 2 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0, "pad": 0.0}
         if temp <= 29.0:
-            return {"fan_sidewall": 3 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0,
-                    "pad": 0.0}
-        return {"fan_sidewall": 0.0, "fan_tunnel": 100.0, "inlet": 0.0, "heater": 0.0,
-                "pad": 100.0 if temp > 30.0 else 0.0}
+            return {"fan_sidewall": 3 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0, "pad": 0.0}
+        return {
+            "fan_sidewall": 0.0,
+            "fan_tunnel": 100.0,
+            "inlet": 0.0,
+            "heater": 0.0,
+            "pad": 100.0 if temp > 30.0 else 0.0,
+        }

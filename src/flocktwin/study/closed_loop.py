@@ -37,12 +37,17 @@ class RunResult:
 
 def controller_context(house: House) -> ControllerContext:
     c = house.cfg
-    return ControllerContext(spec=house.spec, geometry=c.geometry, equipment=c.equipment,
-                             flock=c.flock, welfare=c.welfare)
+    return ControllerContext(
+        spec=house.spec, geometry=c.geometry, equipment=c.equipment, flock=c.flock, welfare=c.welfare
+    )
 
 
-def run_closed_loop(cfg: HouseConfig, controller: Controller, seed: int | None = None,
-                    progress: Callable[[float], None] | None = None) -> RunResult:
+def run_closed_loop(
+    cfg: HouseConfig,
+    controller: Controller,
+    seed: int | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
     """Simulate ``cfg.scenario.days`` under ``controller``; ``progress`` gets the fraction done."""
     import time
 
@@ -86,13 +91,20 @@ def run_closed_loop(cfg: HouseConfig, controller: Controller, seed: int | None =
         if progress is not None and house.t >= next_prog:
             progress(min(house.t / total, 1.0))
             next_prog += total / 200.0
-    sensors = pd.DataFrame(np.vstack(sens_rows), columns=[f"meas_{n}" for n in names],
-                           index=pd.Index(np.concatenate(sens_t), name="t_s"))
+    sensors = pd.DataFrame(
+        np.vstack(sens_rows),
+        columns=[f"meas_{n}" for n in names],
+        index=pd.Index(np.concatenate(sens_t), name="t_s"),
+    )
     sensors = sensors[~sensors.index.duplicated(keep="last")]
-    inputs = pd.DataFrame(in_rows, columns=[f"u_{n}" for n in in_names],
-                          index=pd.Index(in_t, name="t_s"))
-    res = RunResult(house=house, kpis=house.oracle().kpis(), sensors=sensors, inputs=inputs,
-                    wall_s=time.perf_counter() - t_wall)
+    inputs = pd.DataFrame(in_rows, columns=[f"u_{n}" for n in in_names], index=pd.Index(in_t, name="t_s"))
+    res = RunResult(
+        house=house,
+        kpis=house.oracle().kpis(),
+        sensors=sensors,
+        inputs=inputs,
+        wall_s=time.perf_counter() - t_wall,
+    )
     if house.clip_count:
         res.notes.append(f"{house.clip_count} input commands were clipped to equipment limits")
     if any(math.isnan(v) for v in res.kpis.values()):

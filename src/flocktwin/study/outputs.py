@@ -33,8 +33,14 @@ def plot_overview(res: RunResult, path: Path) -> None:
     cfg = res.house.cfg
     fig, ax = plt.subplots(5, 1, figsize=(12, 13), sharex=True)
     tgt = ts["true_target_c"].to_numpy()
-    ax[0].fill_between(d, tgt - cfg.welfare.tnz_below_k, tgt + cfg.welfare.tnz_above_k,
-                       color="tab:green", alpha=0.2, label="TNZ (Ross target ± band)")
+    ax[0].fill_between(
+        d,
+        tgt - cfg.welfare.tnz_below_k,
+        tgt + cfg.welfare.tnz_above_k,
+        color="tab:green",
+        alpha=0.2,
+        label="TNZ (Ross target ± band)",
+    )
     lo, hi = cfg.welfare.fixed_band_c
     ax[0].axhline(lo, color="grey", ls=":", lw=0.8)
     ax[0].axhline(hi, color="grey", ls=":", lw=0.8, label=f"fixed band {lo:g}-{hi:g} °C")
@@ -54,8 +60,12 @@ def plot_overview(res: RunResult, path: Path) -> None:
     ax[3].axhline(cfg.welfare.nh3_max_ppm, color="r", ls="--", lw=0.8)
     ax[3].set_ylabel("NH3 ppm")
     ax[3].legend(loc="upper left", fontsize=7)
-    for col, lab in (("u_fan_sidewall", "side fans %"), ("u_fan_tunnel", "tunnel fans %"),
-                     ("u_inlet", "inlets %"), ("u_pad", "pads %")):
+    for col, lab in (
+        ("u_fan_sidewall", "side fans %"),
+        ("u_fan_tunnel", "tunnel fans %"),
+        ("u_inlet", "inlets %"),
+        ("u_pad", "pads %"),
+    ):
         ax[4].plot(d, ts[col], lw=0.5, label=lab)
     cap = max(cfg.equipment.heaters.capacity_kw, 1e-9)
     ax[4].plot(d, 100.0 * ts["u_heater"] / cap, lw=0.5, label="heater % of capacity")
@@ -63,8 +73,10 @@ def plot_overview(res: RunResult, path: Path) -> None:
     ax[4].set_xlabel("flock age [d]")
     ax[4].legend(loc="upper right", fontsize=7, ncol=5)
     k = res.kpis
-    fig.suptitle(f"{cfg.name}: TNZ {k['time_in_tnz_pct']:.1f} %, NH3>20 {k['nh3_hours_over_20ppm']:.0f} h, "
-                 f"energy {k['energy_total_kwh']:.0f} kWh, BW {k['final_body_weight_g']:.0f} g")
+    fig.suptitle(
+        f"{cfg.name}: TNZ {k['time_in_tnz_pct']:.1f} %, NH3>20 {k['nh3_hours_over_20ppm']:.0f} h, "
+        f"energy {k['energy_total_kwh']:.0f} kWh, BW {k['final_body_weight_g']:.0f} g"
+    )
     for a in ax:
         a.grid(alpha=0.3)
     if np.isfinite(d).any():

@@ -46,12 +46,22 @@ def interface_spec(cfg: HouseConfig) -> InterfaceSpec:
     eq = cfg.equipment
     cap = eq.heaters.capacity_kw
     inputs = (
-        Signal("fan_sidewall", "%", 0.0, 100.0,
-               f"Side-wall (minimum-ventilation) fan capacity commanded; {eq.sidewall_fans.count} "
-               "fans, the last one speed-trimmed"),
-        Signal("fan_tunnel", "%", 0.0, 100.0,
-               f"Tunnel fan capacity commanded; {eq.tunnel_fans.count} fans; the tunnel curtain "
-               "opens with the fans"),
+        Signal(
+            "fan_sidewall",
+            "%",
+            0.0,
+            100.0,
+            f"Side-wall (minimum-ventilation) fan capacity commanded; {eq.sidewall_fans.count} "
+            "fans, the last one speed-trimmed",
+        ),
+        Signal(
+            "fan_tunnel",
+            "%",
+            0.0,
+            100.0,
+            f"Tunnel fan capacity commanded; {eq.tunnel_fans.count} fans; the tunnel curtain "
+            "opens with the fans",
+        ),
         Signal("inlet", "%", 0.0, 100.0, "Side-wall inlet opening"),
         Signal("heater", "kW", 0.0, cap, "Heat output requested (brooders first, then forced-air)"),
         Signal("pad", "%", 0.0, 100.0, "Evaporative pad pump sections running"),
@@ -59,10 +69,11 @@ def interface_spec(cfg: HouseConfig) -> InterfaceSpec:
     meas: list[Signal] = []
     for name, _kind, x, unit, noise in sensor_channels(cfg):
         assert noise is not None
-        desc = f"sensor at {x:.0f} m from the pad end" if name[:4] in ("temp", "rh_1", "rh_2",
-                                                                         "rh_3", "rh_4", "rh_5",
-                                                                         "rh_6", "co2_", "nh3_") \
+        desc = (
+            f"sensor at {x:.0f} m from the pad end"
+            if name[:4] in ("temp", "rh_1", "rh_2", "rh_3", "rh_4", "rh_5", "rh_6", "co2_", "nh3_")
             else "house sensor"
+        )
         meas.append(Signal(name, unit, noise.range_min, noise.range_max, desc))
     for s in inputs:
         meas.append(Signal(f"pos_{s.name}", s.unit, s.min, s.max, f"position feedback: {s.name}"))
@@ -117,9 +128,15 @@ class House:
         self._qv = np.zeros((L.NA, QUEUE_CAP))
         self._qhead = np.zeros(L.NA, dtype=np.int64)
         self._qtail = np.zeros(L.NA, dtype=np.int64)
-        self._delays = np.array([
-            cfg.equipment.sidewall_fans.delay_s, cfg.equipment.tunnel_fans.delay_s,
-            cfg.equipment.inlets.delay_s, cfg.equipment.heaters.delay_s, 0.0])
+        self._delays = np.array(
+            [
+                cfg.equipment.sidewall_fans.delay_s,
+                cfg.equipment.tunnel_fans.delay_s,
+                cfg.equipment.inlets.delay_s,
+                cfg.equipment.heaters.delay_s,
+                0.0,
+            ]
+        )
         self._span = np.array([s.max - s.min for s in self.spec.inputs])
         self._cmd = np.zeros(L.NA)
         self._fc = np.zeros(L.NFC)
@@ -182,16 +199,40 @@ class House:
         width = self._nch + 1 + L.NA + 1
         if self._meas_buf.shape[0] < n_rows_max or self._meas_buf.shape[1] != width:
             self._meas_buf = np.zeros((n_rows_max, width))
-        n = run_kernel(P, self.weather.hourly, self.Z, self.G, self.pos, self.tgt, self._qt,
-                       self._qv, self._qhead, self._qtail, self._sens_y, self._bias, self._stuck,
-                       self._faults, n_steps, self._rs, self._rc, self._meas_buf,
-                       self._log_sum, self._log_out, self.kpi, self.bal, self._fc, self._slow)
+        n = run_kernel(
+            P,
+            self.weather.hourly,
+            self.Z,
+            self.G,
+            self.pos,
+            self.tgt,
+            self._qt,
+            self._qv,
+            self._qhead,
+            self._qtail,
+            self._sens_y,
+            self._bias,
+            self._stuck,
+            self._faults,
+            n_steps,
+            self._rs,
+            self._rc,
+            self._meas_buf,
+            self._log_sum,
+            self._log_out,
+            self.kpi,
+            self.bal,
+            self._fc,
+            self._slow,
+        )
         return self._measurements(self._meas_buf[:n])
 
     def _enqueue(self, a: int, t_act: float, frac: float) -> None:
         if self._qtail[a] - self._qhead[a] >= QUEUE_CAP:
-            raise RuntimeError(f"actuator {INPUT_NAMES[a]}: more than {QUEUE_CAP} commands pending "
-                               "inside the dead time; command less often")
+            raise RuntimeError(
+                f"actuator {INPUT_NAMES[a]}: more than {QUEUE_CAP} commands pending "
+                "inside the dead time; command less often"
+            )
         k = self._qtail[a] % QUEUE_CAP
         self._qt[a, k] = t_act
         self._qv[a, k] = frac
@@ -214,8 +255,10 @@ class House:
             self._sens_y[c] = {
                 L.S_TEMP: self.Z[L.TA, z],
                 L.S_RH: float(relative_humidity(self.Z[L.TA, z], self.Z[L.HW, z], self.P.p_atm)),
-                L.S_CO2: self.Z[L.CO2, z], L.S_NH3: self.Z[L.NH3, z],
-                L.S_TOUT: self.weather.hourly[0, 0], L.S_RHOUT: self.weather.hourly[0, 1],
+                L.S_CO2: self.Z[L.CO2, z],
+                L.S_NH3: self.Z[L.NH3, z],
+                L.S_TOUT: self.weather.hourly[0, 0],
+                L.S_RHOUT: self.weather.hourly[0, 1],
                 L.S_DP: 0.0,
             }[kind]
             del x
@@ -236,10 +279,15 @@ class Oracle:
 
     def flock(self) -> dict[str, float]:
         G = self._h.G
-        return {"body_mass_g": G[L.G_MASS] * 1000.0, "birds_alive": G[L.G_ALIVE],
-                "dead": G[L.G_DEAD], "activity": 1.0 + G[L.G_ACT],
-                "cluster_index": G[L.G_CLUSTER], "panting_index": G[L.G_PANT],
-                "feed_kg": G[L.G_FEED]}
+        return {
+            "body_mass_g": G[L.G_MASS] * 1000.0,
+            "birds_alive": G[L.G_ALIVE],
+            "dead": G[L.G_DEAD],
+            "activity": 1.0 + G[L.G_ACT],
+            "cluster_index": G[L.G_CLUSTER],
+            "panting_index": G[L.G_PANT],
+            "feed_kg": G[L.G_FEED],
+        }
 
     def occupancy(self) -> np.ndarray:
         """Share of the flock in each zone. [-]"""
@@ -254,22 +302,36 @@ class Oracle:
     def storage(self) -> dict[str, float]:
         """Conserved quantities held in the house now (energy relative to 0 °C)."""
         h, P, Z = self._h, self._h.P, self._h.Z
-        energy = float(np.sum(P.c_air * Z[L.TA] + P.c_roof * Z[L.TC] + P.c_wall * Z[L.TW]
-                              + P.c_litter * Z[L.TL] + P.c_ground * Z[L.TG]))
+        energy = float(
+            np.sum(
+                P.c_air * Z[L.TA]
+                + P.c_roof * Z[L.TC]
+                + P.c_wall * Z[L.TW]
+                + P.c_litter * Z[L.TL]
+                + P.c_ground * Z[L.TG]
+            )
+        )
         water = float(np.sum(P.rho * P.zone_volume * Z[L.HW] + Z[L.LW]))
         co2 = float(np.sum(P.zone_volume * Z[L.CO2] * 1e-6))
         nh3 = float(np.sum(P.zone_volume * Z[L.NH3] * 1e-6))
         litter_n = float(np.sum(Z[L.UN] + Z[L.TN]))
         del h
-        return {"energy_j": energy, "water_kg": water, "co2_m3": co2, "nh3_m3": nh3,
-                "litter_n_kg": litter_n}
+        return {"energy_j": energy, "water_kg": water, "co2_m3": co2, "nh3_m3": nh3, "litter_n_kg": litter_n}
 
     def balances(self) -> dict[str, float]:
         b = self._h.bal
         return {
-            "energy_in_j": float(b[L.B_E_VENT] + b[L.B_E_BIRD] + b[L.B_E_HEAT] + b[L.B_E_ROOF]
-                                 + b[L.B_E_WALL] + b[L.B_E_END] + b[L.B_E_DEEP] + b[L.B_E_EVAP]
-                                 + b[L.B_E_COND]),
+            "energy_in_j": float(
+                b[L.B_E_VENT]
+                + b[L.B_E_BIRD]
+                + b[L.B_E_HEAT]
+                + b[L.B_E_ROOF]
+                + b[L.B_E_WALL]
+                + b[L.B_E_END]
+                + b[L.B_E_DEEP]
+                + b[L.B_E_EVAP]
+                + b[L.B_E_COND]
+            ),
             "water_in_kg": float(b[L.B_W_VENT] + b[L.B_W_BIRD] + b[L.B_W_COMB] + b[L.B_W_LITTER_IN]),
             "co2_in_m3": float(b[L.B_C_VENT] + b[L.B_C_SRC]),
             "nh3_in_m3": float(b[L.B_N_VENT] + b[L.B_N_EMIT_M3]),

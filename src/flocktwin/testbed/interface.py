@@ -44,8 +44,16 @@ class InterfaceSpec:
         rows = []
         for kind, sigs in (("input", self.inputs), ("measurement", self.measurements)):
             for s in sigs:
-                rows.append({"kind": kind, "name": s.name, "unit": s.unit, "min": s.min,
-                             "max": s.max, "description": s.description})
+                rows.append(
+                    {
+                        "kind": kind,
+                        "name": s.name,
+                        "unit": s.unit,
+                        "min": s.min,
+                        "max": s.max,
+                        "description": s.description,
+                    }
+                )
         return rows
 
 

@@ -165,8 +165,32 @@ NSL = 6
 
 
 @njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
-def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, stuck,
-               faults, n_steps, rs, rc, meas_out, log_sum, log_out, kpi, bal, fc, slow):
+def run_kernel(
+    P,
+    W,
+    Z,
+    G,
+    pos,
+    tgt,
+    qt,
+    qv,
+    qhead,
+    qtail,
+    sens_y,
+    sens_bias,
+    stuck,
+    faults,
+    n_steps,
+    rs,
+    rc,
+    meas_out,
+    log_sum,
+    log_out,
+    kpi,
+    bal,
+    fc,
+    slow,
+):
     """Advance the truth model n_steps plant steps. Returns the number of sensor rows written."""
     nz = P.nz
     dt = P.dt
@@ -188,7 +212,15 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
         t = G[G_T]
         wx = _interp_weather(W, t)
         t_out, rh_out, w_out, wind, ghi, roof_poa, wall_poa, t_sky = (
-            wx[0], wx[1], wx[2], wx[3], wx[4], wx[5], wx[6], wx[7])
+            wx[0],
+            wx[1],
+            wx[2],
+            wx[3],
+            wx[4],
+            wx[5],
+            wx[6],
+            wx[7],
+        )
         age = t / 86400.0
         day = min(int(age), P.dark_hours.shape[0] - 2)
         hod = (t / 3600.0) % 24.0
@@ -212,13 +244,25 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
         G[G_PAD_WET] += (pos[A_PAD] - G[G_PAD_WET]) * min(dt / P.pad_tau, 1.0)
 
         # --- airflow network (re-solved only when an actuator moved)
-        if (fc[FC_VALID] == 0.0 or fc[FC_SW] != pos[A_SW] or fc[FC_TU] != pos[A_TU]
-                or fc[FC_IN] != pos[A_IN]):
+        if fc[FC_VALID] == 0.0 or fc[FC_SW] != pos[A_SW] or fc[FC_TU] != pos[A_TU] or fc[FC_IN] != pos[A_IN]:
             tun_open = P.tunnel_open * min(1.0, 1.25 * pos[A_TU])
             dp, qsw, qtu, qside, qtun = ventilation_state(
-                pos[A_SW], P.sw_n, P.sw_q0, P.sw_dps, P.sw_min,
-                pos[A_TU], P.tu_n, P.tu_q0, P.tu_dps, P.tu_min,
-                pos[A_IN] * P.inlet_cda + P.leak_cda, tun_open, P.pad_area, P.pad_k, rho)
+                pos[A_SW],
+                P.sw_n,
+                P.sw_q0,
+                P.sw_dps,
+                P.sw_min,
+                pos[A_TU],
+                P.tu_n,
+                P.tu_q0,
+                P.tu_dps,
+                P.tu_min,
+                pos[A_IN] * P.inlet_cda + P.leak_cda,
+                tun_open,
+                P.pad_area,
+                P.pad_k,
+                rho,
+            )
             fc[FC_SW] = pos[A_SW]
             fc[FC_TU] = pos[A_TU]
             fc[FC_IN] = pos[A_IN]
@@ -237,8 +281,9 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
         qnat = 0.0
         if dp_wind > dp:
             qnat = P.leak_cda * np.sqrt(2.0 * (dp_wind - dp) / rho)
-        fan_kw = (fan_group_power(pos[A_SW], P.sw_n, P.sw_kw, P.sw_min)
-                  + fan_group_power(pos[A_TU], P.tu_n, P.tu_kw, P.tu_min))
+        fan_kw = fan_group_power(pos[A_SW], P.sw_n, P.sw_kw, P.sw_min) + fan_group_power(
+            pos[A_TU], P.tu_n, P.tu_kw, P.tu_min
+        )
 
         refresh = (int(t / dt + 0.5) % SLOW_EVERY) == 0 or slow[SL_AEXP, 0] == 0.0
 
@@ -383,8 +428,9 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
             n_ex = zfeed * P.n_excr_per_feed
             water_in = zfeed * (P.drop_water_per_feed + P.spill_per_feed)
 
-            dZ[TA, z] = (rho_cp * (advT + mixT) + q_ra + q_wa + q_la + q_bird * (1 - BIRD_TO_LITTER)
-                         + qh_air + q_end) / P.c_air
+            dZ[TA, z] = (
+                rho_cp * (advT + mixT) + q_ra + q_wa + q_la + q_bird * (1 - BIRD_TO_LITTER) + qh_air + q_end
+            ) / P.c_air
             dZ[TC, z] = (q_ro - q_ra) / P.c_roof
             dZ[TW, z] = (q_wo - q_wa) / P.c_wall
             dZ[TL, z] = (q_bird * BIRD_TO_LITTER + qh_lit - q_la - q_lg - evap * H_FG) / P.c_litter
@@ -459,8 +505,7 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
             nh3_any = max(nh3_any, Z[NH3, z])
             co2_any = max(co2_any, Z[CO2, z])
             rh_any = max(rh_any, rh_z[z])
-        s_gain = max(0.0, 1.0 - 0.03 * max(0.0, target - 2.0 - tb)
-                     - 0.05 * max(0.0, tb - target - 3.0))
+        s_gain = max(0.0, 1.0 - 0.03 * max(0.0, target - 2.0 - tb) - 0.05 * max(0.0, tb - target - 3.0))
         s_gain *= max(0.0, 1.0 - 0.0015 * max(0.0, nh3_b - 10.0))
         dwdt = (P.weight_g[day + 1] - P.weight_g[day]) / 1000.0 / 86400.0
         G[G_MASS] += dt * dwdt * s_gain
@@ -470,8 +515,7 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
         if refresh:
             fc[FC_STRESS] = 0.0
             if tb > 27.0:
-                twb_b = wet_bulb(ta_b, saturation_humidity_ratio(ta_b, P.p_atm) * rh_b / 100.0,
-                                 P.p_atm)
+                twb_b = wet_bulb(ta_b, saturation_humidity_ratio(ta_b, P.p_atm) * rh_b / 100.0, P.p_atm)
                 thi = thi_tao_xin(ta_b, twb_b) - (ta_b - tb)
                 fc[FC_STRESS] = max(thi - 31.0, 0.0)
         heat_stress = fc[FC_STRESS]
@@ -527,7 +571,6 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
         G[G_SAMPLE_I] += 1.0
         if G[G_SAMPLE_I] >= P.sample_every:
             G[G_SAMPLE_I] = 0.0
-            days_run = t_new / 86400.0
             for c in range(nch):
                 kind = P.sensor_kind[c]
                 zc = P.sensor_zone[c]
@@ -548,8 +591,12 @@ def run_kernel(P, W, Z, G, pos, tgt, qt, qv, qhead, qtail, sens_y, sens_bias, st
                 else:
                     truth = np.nan
                 sens_y[c] += P.sensor_alpha[c] * (truth - sens_y[c])
-                val = (sens_y[c] * (1.0 + P.sensor_gain_drift[c] * t_new) + sens_bias[c]
-                       + P.sensor_drift[c] * t_new + P.sensor_noise[c] * normal(rs, rc))
+                val = (
+                    sens_y[c] * (1.0 + P.sensor_gain_drift[c] * t_new)
+                    + sens_bias[c]
+                    + P.sensor_drift[c] * t_new
+                    + P.sensor_noise[c] * normal(rs, rc)
+                )
                 for fi in range(faults.shape[0]):
                     if int(faults[fi, 0]) != c or t_new < faults[fi, 2] or t_new >= faults[fi, 3]:
                         continue

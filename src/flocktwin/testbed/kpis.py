@@ -10,9 +10,20 @@ if TYPE_CHECKING:
     from flocktwin.testbed.house import House
 
 KPI_KEYS = (
-    "time_in_tnz_pct", "time_in_fixed_band_pct", "nh3_hours_over_20ppm", "co2_hours_over_3000ppm",
-    "rh_hours_over_90pct", "energy_fan_kwh", "energy_heat_kwh", "fuel_litres", "cooling_water_m3",
-    "actuation_changes", "final_body_weight_g", "fcr", "mortality_pct", "nh3_emitted_g_per_bird",
+    "time_in_tnz_pct",
+    "time_in_fixed_band_pct",
+    "nh3_hours_over_20ppm",
+    "co2_hours_over_3000ppm",
+    "rh_hours_over_90pct",
+    "energy_fan_kwh",
+    "energy_heat_kwh",
+    "fuel_litres",
+    "cooling_water_m3",
+    "actuation_changes",
+    "final_body_weight_g",
+    "fcr",
+    "mortality_pct",
+    "nh3_emitted_g_per_bird",
 )
 
 

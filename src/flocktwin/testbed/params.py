@@ -138,8 +138,9 @@ def sensor_channels(cfg: HouseConfig) -> list[tuple[str, int, float, str, Sensor
     ch.append(("t_out", S_TOUT, 0.0, "°C", s.temperature))
     ch.append(("rh_out", S_RHOUT, 0.0, "%", s.humidity))
     # static pressure transducer, +-1 Pa class
-    dp = SensorNoise(bias_sd=0.5, bias_max=1.0, noise_sd=0.3, tau_s=1.0, resolution=0.1,
-                     range_min=0.0, range_max=250.0)
+    dp = SensorNoise(
+        bias_sd=0.5, bias_max=1.0, noise_sd=0.3, tau_s=1.0, resolution=0.1, range_min=0.0, range_max=250.0
+    )
     ch.append(("static_pressure", S_DP, 0.0, "Pa", dp))
     return ch
 
@@ -151,13 +152,20 @@ def fault_table(cfg: HouseConfig) -> np.ndarray:
         if f.channel not in names:
             raise ValueError(f"sensors.faults: unknown channel {f.channel!r}; known: {names}")
         t0 = f.start_h * 3600.0
-        rows.append([names.index(f.channel), FAULT_KINDS[f.kind], t0, t0 + f.duration_h * 3600.0,
-                     f.magnitude, f.probability])
+        rows.append(
+            [
+                names.index(f.channel),
+                FAULT_KINDS[f.kind],
+                t0,
+                t0 + f.duration_h * 3600.0,
+                f.magnitude,
+                f.probability,
+            ]
+        )
     return np.array(rows, dtype=np.float64).reshape(-1, 6)
 
 
-def build_params(cfg: HouseConfig, p_atm: float, t_deep: float,
-                 rng: np.random.Generator) -> KernelParams:
+def build_params(cfg: HouseConfig, p_atm: float, t_deep: float, rng: np.random.Generator) -> KernelParams:
     g, env, fl, eq, fk = cfg.geometry, cfg.envelope, cfg.floor, cfg.equipment, cfg.flock
     sc = cfg.scenario
     nz = g.n_zones
@@ -182,14 +190,25 @@ def build_params(cfg: HouseConfig, p_atm: float, t_deep: float,
     litter_water = litter_dry * mc / (1 - mc)
     c_litter = litter_dry * 1700.0 + litter_water * 4180.0
     c_ground = zone_floor * fl.soil_depth_m * fl.soil_heat_capacity_mj_m3k * 1e6
-    g_lg = zone_floor / (fl.litter_depth_m / (2 * fl.litter_conductivity_w_mk)
-                         + fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk))
-    g_gd = zone_floor / (fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk)
-                         + fl.deep_ground_resistance_m2k_w)
+    g_lg = zone_floor / (
+        fl.litter_depth_m / (2 * fl.litter_conductivity_w_mk)
+        + fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk)
+    )
+    g_gd = zone_floor / (fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk) + fl.deep_ground_resistance_m2k_w)
     pads = eq.pads
     heaters = eq.heaters
-    act_rate = np.array([eq.sidewall_fans.rate_pct_s, eq.tunnel_fans.rate_pct_s,
-                         eq.inlets.rate_pct_s, heaters.rate_pct_s, 100.0]) / 100.0
+    act_rate = (
+        np.array(
+            [
+                eq.sidewall_fans.rate_pct_s,
+                eq.tunnel_fans.rate_pct_s,
+                eq.inlets.rate_pct_s,
+                heaters.rate_pct_s,
+                100.0,
+            ]
+        )
+        / 100.0
+    )
     dark = np.zeros(71)
     for day0, hours in fk.lighting:
         dark[day0:] = hours
@@ -201,8 +220,11 @@ def build_params(cfg: HouseConfig, p_atm: float, t_deep: float,
     tau = np.array([n.tau_s for n in noise])
     sample_dt = cfg.sensors.sample_period_s
     alpha = np.where(tau > 0, 1.0 - np.exp(-sample_dt / np.maximum(tau, 1e-9)), 1.0)
-    ph = fl.litter_ph + rng.normal(0.0, fl.litter_ph_zone_sd, nz) if fl.litter_ph_zone_sd > 0 \
+    ph = (
+        fl.litter_ph + rng.normal(0.0, fl.litter_ph_zone_sd, nz)
+        if fl.litter_ph_zone_sd > 0
         else np.full(nz, fl.litter_ph)
+    )
     sample_every = max(1, round(sample_dt / dt))
     if abs(sample_every * dt - sample_dt) > 1e-9:
         raise ValueError("sensors.sample_period_s must be a multiple of scenario.step_s")
@@ -210,57 +232,104 @@ def build_params(cfg: HouseConfig, p_atm: float, t_deep: float,
     if abs(log_every * dt - sc.log_interval_s) > 1e-9:
         raise ValueError("scenario.log_interval_s must be a multiple of scenario.step_s")
     return KernelParams(
-        nz=nz, dt=dt, p_atm=p_atm, rho=rho, rho_cp=rho_cp, zone_volume=zone_volume,
-        zone_floor=zone_floor, cross_section=g.tunnel_cross_section_m2,
+        nz=nz,
+        dt=dt,
+        p_atm=p_atm,
+        rho=rho,
+        rho_cp=rho_cp,
+        zone_volume=zone_volume,
+        zone_floor=zone_floor,
+        cross_section=g.tunnel_cross_section_m2,
         c_air=rho_cp * zone_volume + env.equipment_heat_capacity_mj_k * 1e6 / nz,
         c_roof=ceiling * env.ceiling_heat_capacity_kj_m2k * 1e3,
         c_wall=wall * env.wall_heat_capacity_kj_m2k * 1e3,
-        c_litter=c_litter, c_ground=c_ground, a_ceiling=ceiling, a_wall=wall,
-        r_ceiling=env.ceiling_rsi, r_wall=env.wall_rsi, g_end=g_end, g_curtain=g_curtain,
-        h_in0=env.h_inside_w_m2k, h_inv=env.h_inside_per_ms,
-        roof_alpha=env.roof_solar_absorptance, wall_alpha=env.wall_solar_absorptance,
-        h_rad=5.0, g_litter_ground=g_lg, g_ground_deep=g_gd, t_deep=t_deep,
-        litter_dry_kg=litter_dry, litter_rs=fl.litter_surface_resistance_s_m, mixing=env.mixing_flow_m3_s,
-        sw_n=float(eq.sidewall_fans.count), sw_q0=eq.sidewall_fans.free_air_flow_m3_s,
-        sw_dps=eq.sidewall_fans.shutoff_pressure_pa, sw_kw=eq.sidewall_fans.power_kw,
+        c_litter=c_litter,
+        c_ground=c_ground,
+        a_ceiling=ceiling,
+        a_wall=wall,
+        r_ceiling=env.ceiling_rsi,
+        r_wall=env.wall_rsi,
+        g_end=g_end,
+        g_curtain=g_curtain,
+        h_in0=env.h_inside_w_m2k,
+        h_inv=env.h_inside_per_ms,
+        roof_alpha=env.roof_solar_absorptance,
+        wall_alpha=env.wall_solar_absorptance,
+        h_rad=5.0,
+        g_litter_ground=g_lg,
+        g_ground_deep=g_gd,
+        t_deep=t_deep,
+        litter_dry_kg=litter_dry,
+        litter_rs=fl.litter_surface_resistance_s_m,
+        mixing=env.mixing_flow_m3_s,
+        sw_n=float(eq.sidewall_fans.count),
+        sw_q0=eq.sidewall_fans.free_air_flow_m3_s,
+        sw_dps=eq.sidewall_fans.shutoff_pressure_pa,
+        sw_kw=eq.sidewall_fans.power_kw,
         sw_min=eq.sidewall_fans.min_speed,
-        tu_n=float(eq.tunnel_fans.count), tu_q0=eq.tunnel_fans.free_air_flow_m3_s,
-        tu_dps=eq.tunnel_fans.shutoff_pressure_pa, tu_kw=eq.tunnel_fans.power_kw,
+        tu_n=float(eq.tunnel_fans.count),
+        tu_q0=eq.tunnel_fans.free_air_flow_m3_s,
+        tu_dps=eq.tunnel_fans.shutoff_pressure_pa,
+        tu_kw=eq.tunnel_fans.power_kw,
         tu_min=eq.tunnel_fans.min_speed,
         inlet_cda=eq.inlets.count * eq.inlets.area_each_m2 * eq.inlets.discharge_coefficient,
-        leak_cda=0.6 * env.leakage_area_m2, tunnel_open=eq.tunnel_opening_m2,
+        leak_cda=0.6 * env.leakage_area_m2,
+        tunnel_open=eq.tunnel_opening_m2,
         pad_area=pads.area_m2,
         pad_k=pads.pressure_drop_pa / pads.design_face_velocity_m_s**2,
-        pad_eta=pads.saturation_efficiency, pad_vd=pads.design_face_velocity_m_s,
-        pad_bleed=pads.bleed_fraction, pad_kw=pads.pump_kw, pad_tau=pads.wetting_time_constant_s,
+        pad_eta=pads.saturation_efficiency,
+        pad_vd=pads.design_face_velocity_m_s,
+        pad_bleed=pads.bleed_fraction,
+        pad_kw=pads.pump_kw,
+        pad_tau=pads.wetting_time_constant_s,
         brooder_w=heaters.brooder_count * heaters.brooder_kw * 1e3,
         forced_w=heaters.forced_air_count * heaters.forced_air_kw * 1e3,
-        forced_unit_w=max(heaters.forced_air_kw * 1e3, 1.0), forced_fan_kw=heaters.forced_air_fan_kw,
-        brooder_rad=heaters.brooder_radiant_fraction, lhv=heaters.fuel_lhv_mj_kg * 1e6,
-        act_rate=act_rate, birds_placed=float(fk.birds_placed), heat_scale=fk.heat_scale,
-        dark_factor=fk.dark_activity_factor, act_sd=fk.activity_sd, act_tau=fk.activity_tau_s,
-        occ_tau=fk.occupancy_tau_s, occ_scale=fk.occupancy_temp_scale_k,
+        forced_unit_w=max(heaters.forced_air_kw * 1e3, 1.0),
+        forced_fan_kw=heaters.forced_air_fan_kw,
+        brooder_rad=heaters.brooder_radiant_fraction,
+        lhv=heaters.fuel_lhv_mj_kg * 1e6,
+        act_rate=act_rate,
+        birds_placed=float(fk.birds_placed),
+        heat_scale=fk.heat_scale,
+        dark_factor=fk.dark_activity_factor,
+        act_sd=fk.activity_sd,
+        act_tau=fk.activity_tau_s,
+        occ_tau=fk.occupancy_tau_s,
+        occ_scale=fk.occupancy_temp_scale_k,
         mort_week1=fk.baseline_mortality_first_week_pct_d / 100 / 86400,
         mort_later=fk.baseline_mortality_pct_d / 100 / 86400,
-        weight_g=ross_daily_weight_table(70), intake_g=ross_daily_intake_table(70),
-        dark_hours=dark, dark_start_h=fk.dark_start_h,
-        k_uric=fl.uric_mineralisation_per_d / 86400.0, kg0=fl.nh3_mass_transfer_m_h / 3600.0,
-        sorption_kd=fl.tan_sorption_l_kg * 1e-3, ph=np.asarray(ph, float),
-        ph_slope=fl.litter_ph_per_day, n_excr_per_feed=N_EXCRETED_PER_FEED,
-        drop_water_per_feed=DROPPINGS_WATER_PER_FEED, spill_per_feed=SPILL_PER_FEED, manure_dm_per_feed=MANURE_DM_PER_FEED,
+        weight_g=ross_daily_weight_table(70),
+        intake_g=ross_daily_intake_table(70),
+        dark_hours=dark,
+        dark_start_h=fk.dark_start_h,
+        k_uric=fl.uric_mineralisation_per_d / 86400.0,
+        kg0=fl.nh3_mass_transfer_m_h / 3600.0,
+        sorption_kd=fl.tan_sorption_l_kg * 1e-3,
+        ph=np.asarray(ph, float),
+        ph_slope=fl.litter_ph_per_day,
+        n_excr_per_feed=N_EXCRETED_PER_FEED,
+        drop_water_per_feed=DROPPINGS_WATER_PER_FEED,
+        spill_per_feed=SPILL_PER_FEED,
+        manure_dm_per_feed=MANURE_DM_PER_FEED,
         co2_out=cfg.weather.co2_outdoor_ppm,
-        tnz_below=cfg.welfare.tnz_below_k, tnz_above=cfg.welfare.tnz_above_k,
-        fixed_lo=cfg.welfare.fixed_band_c[0], fixed_hi=cfg.welfare.fixed_band_c[1],
-        nh3_max=cfg.welfare.nh3_max_ppm, co2_max=cfg.welfare.co2_max_ppm,
+        tnz_below=cfg.welfare.tnz_below_k,
+        tnz_above=cfg.welfare.tnz_above_k,
+        fixed_lo=cfg.welfare.fixed_band_c[0],
+        fixed_hi=cfg.welfare.fixed_band_c[1],
+        nh3_max=cfg.welfare.nh3_max_ppm,
+        co2_max=cfg.welfare.co2_max_ppm,
         rh_max=cfg.welfare.rh_max_pct,
-        sensor_kind=kinds, sensor_zone=zones, sensor_alpha=alpha,
+        sensor_kind=kinds,
+        sensor_zone=zones,
+        sensor_alpha=alpha,
         sensor_noise=np.array([n.noise_sd for n in noise]),
         sensor_drift=np.array([n.drift_per_day for n in noise]) / 86400.0,
         sensor_gain_drift=np.array([n.gain_drift_per_day for n in noise]) / 86400.0,
         sensor_res=np.array([n.resolution for n in noise]),
         sensor_lo=np.array([n.range_min for n in noise], dtype=float),
         sensor_hi=np.array([n.range_max for n in noise], dtype=float),
-        sample_every=int(sample_every), log_every=int(log_every),
+        sample_every=int(sample_every),
+        log_every=int(log_every),
     )
 
 

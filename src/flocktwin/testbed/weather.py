@@ -25,8 +25,16 @@ log = logging.getLogger(__name__)
 
 # Column indices of Weather.hourly
 T_OUT, RH_OUT, W_OUT, WIND, GHI, ROOF_POA, WALL_POA, T_SKY = range(8)
-COLUMNS = ("t_out_c", "rh_out_pct", "w_out", "wind_m_s", "ghi_w_m2", "roof_poa_w_m2",
-           "wall_poa_w_m2", "t_sky_c")
+COLUMNS = (
+    "t_out_c",
+    "rh_out_pct",
+    "w_out",
+    "wind_m_s",
+    "ghi_w_m2",
+    "roof_poa_w_m2",
+    "wall_poa_w_m2",
+    "t_sky_c",
+)
 
 
 class WeatherError(ValueError):
@@ -79,18 +87,36 @@ def _read_any(path: Path) -> tuple[pd.DataFrame, dict]:
     try:
         if name.endswith(".epw"):
             data, meta = pvlib.iotools.read_epw(str(path), coerce_year=2001)
-            meta = {"latitude": meta["latitude"], "longitude": meta["longitude"],
-                    "TZ": meta["TZ"], "altitude": meta.get("altitude", 0.0)}
+            meta = {
+                "latitude": meta["latitude"],
+                "longitude": meta["longitude"],
+                "TZ": meta["TZ"],
+                "altitude": meta.get("altitude", 0.0),
+            }
         elif name.endswith(".tm2") or name.endswith(".tmy2"):
             data, meta = pvlib.iotools.read_tmy2(str(path))
-            meta = {"latitude": meta["latitude"], "longitude": meta["longitude"],
-                    "TZ": meta["TZ"], "altitude": meta.get("altitude", 0.0)}
+            # pvlib leaves TMY2 in file units: tenths of °C and of m/s
+            data = data.assign(DryBulb=data["DryBulb"] / 10.0, Wspd=data["Wspd"] / 10.0)
+            meta = {
+                "latitude": meta["latitude"],
+                "longitude": meta["longitude"],
+                "TZ": meta["TZ"],
+                "altitude": meta.get("altitude", 0.0),
+            }
         else:
             data, meta = pvlib.iotools.read_tmy3(str(path), coerce_year=2001, map_variables=True)
     except Exception as exc:  # pvlib raises many types; re-raise with the file named
         raise WeatherError(f"cannot read weather file {path}: {exc}") from exc
-    rename = {"atmospheric_pressure": "pressure", "DryBulb": "temp_air", "RHum": "relative_humidity",
-              "GHI": "ghi", "DNI": "dni", "DHI": "dhi", "Wspd": "wind_speed", "Pressure": "pressure"}
+    rename = {
+        "atmospheric_pressure": "pressure",
+        "DryBulb": "temp_air",
+        "RHum": "relative_humidity",
+        "GHI": "ghi",
+        "DNI": "dni",
+        "DHI": "dhi",
+        "Wspd": "wind_speed",
+        "Pressure": "pressure",
+    }
     data = data.rename(columns={k: v for k, v in rename.items() if k in data.columns})
     need = ["temp_air", "relative_humidity", "ghi", "dni", "dhi", "wind_speed"]
     missing = [c for c in need if c not in data.columns]
@@ -112,9 +138,15 @@ def _pressure_pa(data: pd.DataFrame, altitude_m: float) -> float:
     return 101325.0 * (1 - 2.25577e-5 * altitude_m) ** 5.25588
 
 
-def _roof_and_wall_irradiance(times: pd.DatetimeIndex, ghi: np.ndarray, dni: np.ndarray,
-                              dhi: np.ndarray, lat: float, lon: float,
-                              geom: GeometryConfig) -> tuple[np.ndarray, np.ndarray]:
+def _roof_and_wall_irradiance(
+    times: pd.DatetimeIndex,
+    ghi: np.ndarray,
+    dni: np.ndarray,
+    dhi: np.ndarray,
+    lat: float,
+    lon: float,
+    geom: GeometryConfig,
+) -> tuple[np.ndarray, np.ndarray]:
     import pvlib
 
     sp = pvlib.solarposition.get_solarposition(times, lat, lon)
@@ -124,8 +156,9 @@ def _roof_and_wall_irradiance(times: pd.DatetimeIndex, ghi: np.ndarray, dni: np.
     sides = [(ax + 90.0) % 360.0, (ax - 90.0) % 360.0]
 
     def poa(tilt: float, az: float) -> np.ndarray:
-        r = pvlib.irradiance.get_total_irradiance(tilt, az, zen, azi, dni, ghi, dhi,
-                                                  albedo=0.2, model="isotropic")
+        r = pvlib.irradiance.get_total_irradiance(
+            tilt, az, zen, azi, dni, ghi, dhi, albedo=0.2, model="isotropic"
+        )
         return np.nan_to_num(np.asarray(r["poa_global"], dtype=float), nan=0.0).clip(min=0.0)
 
     roof = 0.5 * (poa(geom.roof_pitch_deg, sides[0]) + poa(geom.roof_pitch_deg, sides[1]))
@@ -133,22 +166,48 @@ def _roof_and_wall_irradiance(times: pd.DatetimeIndex, ghi: np.ndarray, dni: np.
     return roof, wall
 
 
-def _assemble(t: np.ndarray, rh: np.ndarray, wind: np.ndarray, ghi: np.ndarray, dni: np.ndarray,
-              dhi: np.ndarray, times: pd.DatetimeIndex, lat: float, lon: float, tz: float,
-              pressure: float, annual_mean: float, start: dt.date, geom: GeometryConfig,
-              source: str) -> Weather:
+def _assemble(
+    t: np.ndarray,
+    rh: np.ndarray,
+    wind: np.ndarray,
+    ghi: np.ndarray,
+    dni: np.ndarray,
+    dhi: np.ndarray,
+    times: pd.DatetimeIndex,
+    lat: float,
+    lon: float,
+    tz: float,
+    pressure: float,
+    annual_mean: float,
+    start: dt.date,
+    geom: GeometryConfig,
+    source: str,
+) -> Weather:
     roof, wall = _roof_and_wall_irradiance(times, ghi, dni, dhi, lat, lon, geom)
     tk = t + 273.15
     t_sky = 0.0552 * tk**1.5 - 273.15  # Swinbank (1963) clear-sky temperature
     rh = np.clip(rh, 1.0, 100.0)
     w = humidity_ratio(t, rh, pressure)
     hourly = np.column_stack([t, rh, w, np.clip(wind, 0, 40), ghi, roof, wall, t_sky])
-    return Weather(hourly=hourly, pressure_pa=pressure, annual_mean_c=annual_mean, latitude=lat,
-                   longitude=lon, utc_offset_h=tz, start=start, source=source)
+    return Weather(
+        hourly=hourly,
+        pressure_pa=pressure,
+        annual_mean_c=annual_mean,
+        latitude=lat,
+        longitude=lon,
+        utc_offset_h=tz,
+        start=start,
+        source=source,
+    )
 
 
-def load_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, days: float,
-                 rng: np.random.Generator | None = None) -> Weather:
+def load_weather(
+    cfg: WeatherConfig,
+    geom: GeometryConfig,
+    start: dt.date,
+    days: float,
+    rng: np.random.Generator | None = None,
+) -> Weather:
     """Weather for a cycle of `days` from local midnight of `start` (plus a 2-day margin)."""
     n_hours = int(np.ceil(days * 24)) + 48
     if cfg.source == "synthetic":
@@ -166,8 +225,7 @@ def load_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, days:
     g_raw = data["ghi"].to_numpy(dtype=float)
     n_raw = data["dni"].to_numpy(dtype=float)
     d_raw = data["dhi"].to_numpy(dtype=float)
-    start_hoy = (dt.datetime(start.year, start.month, start.day) -
-                 dt.datetime(start.year, 1, 1)).days * 24
+    start_hoy = (dt.datetime(start.year, start.month, start.day) - dt.datetime(start.year, 1, 1)).days * 24
     if start.month == 2 and start.day == 29:
         raise WeatherError("a 29 February start has no TMY day; choose another date")
     if _is_leap(start.year) and start.month > 2:
@@ -184,20 +242,40 @@ def load_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, days:
     if not np.all(np.isfinite(t)) or not np.all(np.isfinite(rh)):
         raise WeatherError(f"weather file {path} has missing temperature or humidity values")
     tzinfo = dt.timezone(dt.timedelta(hours=tz))
-    times = pd.DatetimeIndex([dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo)
-                              + dt.timedelta(hours=int(i) + 0.5) for i in k])
+    times = pd.DatetimeIndex(
+        [
+            dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5)
+            for i in k
+        ]
+    )
     pressure = _pressure_pa(data, float(meta.get("altitude", 0.0)))
     log.info("weather %s: %d h from %s, p=%.0f Pa", path.name, n_hours, start, pressure)
-    return _assemble(t, rh, wind, np.nan_to_num(ghi), np.nan_to_num(dni), np.nan_to_num(dhi),
-                     times, lat, lon, tz, pressure, float(np.mean(t_raw)), start, geom, str(path))
+    return _assemble(
+        t,
+        rh,
+        wind,
+        np.nan_to_num(ghi),
+        np.nan_to_num(dni),
+        np.nan_to_num(dhi),
+        times,
+        lat,
+        lon,
+        tz,
+        pressure,
+        float(np.mean(t_raw)),
+        start,
+        geom,
+        str(path),
+    )
 
 
 def _is_leap(y: int) -> bool:
     return y % 4 == 0 and (y % 100 != 0 or y % 400 == 0)
 
 
-def synthetic_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, n_hours: int,
-                      rng: np.random.Generator) -> Weather:
+def synthetic_weather(
+    cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, n_hours: int, rng: np.random.Generator
+) -> Weather:
     """Seeded synthetic weather: diurnal sine plus AR(1) day-to-day anomalies, RH anti-
     correlated with temperature, Haurwitz clear-sky GHI scaled by a random daily clearness,
     split into beam and diffuse with Erbs."""
@@ -216,8 +294,12 @@ def synthetic_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, 
     wind = np.clip(3.0 + rng.normal(0, 1.0, n_hours), 0, 15)
     tz = round(cfg.synthetic_longitude / 15.0)
     tzinfo = dt.timezone(dt.timedelta(hours=tz))
-    times = pd.DatetimeIndex([dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo)
-                              + dt.timedelta(hours=int(i) + 0.5) for i in k])
+    times = pd.DatetimeIndex(
+        [
+            dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5)
+            for i in k
+        ]
+    )
     sp = pvlib.solarposition.get_solarposition(times, cfg.synthetic_latitude, cfg.synthetic_longitude)
     cs = pvlib.clearsky.haurwitz(sp["apparent_zenith"]).to_numpy().ravel()
     clear = rng.uniform(0.3, 1.0, n_days)[day]
@@ -225,6 +307,20 @@ def synthetic_weather(cfg: WeatherConfig, geom: GeometryConfig, start: dt.date, 
     erbs = pvlib.irradiance.erbs(ghi, sp["zenith"].to_numpy(), times)
     dni = np.nan_to_num(np.asarray(erbs["dni"], dtype=float))
     dhi = np.nan_to_num(np.asarray(erbs["dhi"], dtype=float))
-    return _assemble(t, rh, wind, ghi, dni, dhi, times, cfg.synthetic_latitude,
-                     cfg.synthetic_longitude, float(tz), 101325.0, cfg.synthetic_mean_c, start,
-                     geom, "synthetic")
+    return _assemble(
+        t,
+        rh,
+        wind,
+        ghi,
+        dni,
+        dhi,
+        times,
+        cfg.synthetic_latitude,
+        cfg.synthetic_longitude,
+        float(tz),
+        101325.0,
+        cfg.synthetic_mean_c,
+        start,
+        geom,
+        "synthetic",
+    )

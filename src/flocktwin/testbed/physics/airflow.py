@@ -44,9 +44,23 @@ def fan_group_power(frac, count, power_kw, min_speed):
 
 
 @njit(cache=True)
-def ventilation_state(sw_frac, sw_n, sw_q0, sw_dps, sw_min,
-                      tu_frac, tu_n, tu_q0, tu_dps, tu_min,
-                      side_cda_m2, tunnel_open_m2, pad_area_m2, pad_k, rho):
+def ventilation_state(
+    sw_frac,
+    sw_n,
+    sw_q0,
+    sw_dps,
+    sw_min,
+    tu_frac,
+    tu_n,
+    tu_q0,
+    tu_dps,
+    tu_min,
+    side_cda_m2,
+    tunnel_open_m2,
+    pad_area_m2,
+    pad_k,
+    rho,
+):
     """Solve the house static pressure where fan flow equals inlet flow.
 
     side_cda_m2: Cd x open area of side inlets plus leakage. [m²]

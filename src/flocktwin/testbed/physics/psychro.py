@@ -1,7 +1,7 @@
 """Psychrometrics of moist air.
 
-Saturation pressure: Alduchov & Eskridge (1996) Magnus form, within 0.1 % of
-Hyland-Wexler over -40..50 °C. Humidity ratio, enthalpy and the wet-bulb relation
+Saturation pressure over water: Buck (1996) "enhanced" form, within 0.05 % of
+Hyland-Wexler over 0..50 °C. Humidity ratio, enthalpy and the wet-bulb relation
 follow ASHRAE Fundamentals (2017) ch. 1, eqs. 20, 32 and 35.
 """
 
@@ -24,7 +24,7 @@ def saturation_pressure(t_c):
     t_c: air temperature. [°C]
     returns: saturation pressure. [Pa]
     """
-    return 610.94 * np.exp(17.625 * t_c / (t_c + 243.04))
+    return 611.21 * np.exp((18.678 - t_c / 234.5) * (t_c / (257.14 + t_c)))
 
 
 @njit(cache=True)
@@ -74,18 +74,9 @@ def wet_bulb(t_c, w, p_pa):
     for _ in range(40):
         mid = 0.5 * (lo + hi)
         ws = saturation_humidity_ratio(mid, p_pa)
-        w_mid = ((2501.0 - 2.326 * mid) * ws - 1.006 * (t_c - mid)) / (
-            2501.0 + 1.86 * t_c - 4.186 * mid
-        )
+        w_mid = ((2501.0 - 2.326 * mid) * ws - 1.006 * (t_c - mid)) / (2501.0 + 1.86 * t_c - 4.186 * mid)
         if w_mid > w:
             hi = mid
         else:
             lo = mid
     return 0.5 * (lo + hi)
-
-
-@njit(cache=True)
-def dew_point(t_c, rh_pct):
-    """Dew point by inverting the Magnus form. [°C]"""
-    g = np.log(max(rh_pct, 1e-6) / 100.0) + 17.625 * t_c / (t_c + 243.04)
-    return 243.04 * g / (17.625 - g)

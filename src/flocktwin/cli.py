@@ -1,0 +1,174 @@
+"""The ``flocktwin`` command line."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from flocktwin.config import ConfigError, HouseConfig, load_config, load_preset, preset_names
+
+app = typer.Typer(
+    add_completion=False, help="flocktwin: broiler-house digital twin and testbed.", no_args_is_help=True
+)
+bench_app = typer.Typer(help="Benchmarks that print the figures the issues ask for.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+console = Console()
+log = logging.getLogger("flocktwin")
+
+
+def _config(preset: str, config: Path | None, overrides: dict[str, Any]) -> HouseConfig:
+    try:
+        if config is not None:
+            return load_config(config, overrides)
+        return load_preset(preset, overrides)
+    except ConfigError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>5.1f} %"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def _kpi_table(title: str, kpis: dict[str, float], keys: list[str] | None = None) -> Table:
+    t = Table(title=title)
+    t.add_column("KPI")
+    t.add_column("value", justify="right")
+    for k in keys or list(kpis):
+        v = kpis[k]
+        t.add_row(k, f"{v:,.2f}" if abs(v) < 1e6 else f"{v:,.0f}")
+    return t
+
+
+@app.callback()
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log at INFO level.")] = False,
+) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+
+
+@app.command()
+def simulate(
+    preset: Annotated[str, typer.Option(help=f"Preset: {', '.join(preset_names())}.")] = "default",
+    config: Annotated[Path | None, typer.Option(help="TOML file (may start with base = '<preset>').")] = None,
+    weather: Annotated[
+        str | None, typer.Option(help="'greensboro', 'synthetic' or a TMY2/TMY3/EPW path.")
+    ] = None,
+    start: Annotated[str | None, typer.Option(help="Placement date, YYYY-MM-DD.")] = None,
+    days: Annotated[float | None, typer.Option(help="Simulated days.")] = None,
+    controller: Annotated[str, typer.Option(help="'rbc', 'curve' or package.module:Class.")] = "rbc",
+    seed: Annotated[int | None, typer.Option(help="Random seed (noise, weather, biology).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Output folder (default runs/<preset>-<controller>-s<seed>).")
+    ] = None,
+) -> None:
+    """Run one flock cycle in closed loop and write timeseries.parquet, kpis.json and a plot."""
+    from flocktwin.control import ControllerError, load_controller
+    from flocktwin.study.closed_loop import run_closed_loop
+    from flocktwin.study.outputs import write_run
+
+    ov: dict[str, Any] = {"scenario": {}}
+    if weather is not None:
+        ov["weather"] = {"source": weather}
+    if start is not None:
+        try:
+            ov["scenario"]["start"] = dt.date.fromisoformat(start)
+        except ValueError as exc:
+            console.print(f"[red]error:[/red] --start {start!r} is not a date (YYYY-MM-DD)")
+            raise typer.Exit(2) from exc
+    if days is not None:
+        ov["scenario"]["days"] = days
+    if seed is not None:
+        ov["scenario"]["seed"] = seed
+    cfg = _config(preset, config, ov)
+    try:
+        ctl = load_controller(controller)
+    except ControllerError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from exc
+    s = cfg.scenario
+    out = out or Path("runs") / f"{cfg.name}-{controller.split(':')[-1].lower()}-s{s.seed}"
+    console.print(
+        f"[bold]{cfg.name}[/bold]: {cfg.flock.birds_placed:,} birds, {s.days:g} d from {s.start}, "
+        f"weather {cfg.weather.source}, controller {controller}, seed {s.seed}"
+    )
+    with _progress() as prog:
+        task = prog.add_task("simulating", total=1.0)
+        res = run_closed_loop(cfg, ctl, progress=lambda f: prog.update(task, completed=f))
+        prog.update(task, completed=1.0)
+    meta = {
+        "preset": preset,
+        "config": str(config) if config else None,
+        "controller": controller,
+        "seed": s.seed,
+        "start": str(s.start),
+        "days": s.days,
+        "weather": cfg.weather.source,
+        "wall_s": round(res.wall_s, 2),
+        "notes": res.notes,
+    }
+    paths = write_run(res, out, meta)
+    console.print(_kpi_table(f"KPIs ({controller}, seed {s.seed})", res.kpis))
+    for n in res.notes:
+        console.print(f"[yellow]note:[/yellow] {n}")
+    console.print(f"wrote {', '.join(str(p) for p in paths.values())}  ({res.wall_s:.1f} s wall)")
+
+
+@app.command()
+def presets() -> None:
+    """List the shipped presets."""
+    for n in preset_names():
+        c = load_preset(n)
+        console.print(f"{n}: heater {c.equipment.heaters.capacity_kw:g} kW, TNZ mode {c.welfare.tnz_mode}")
+
+
+@app.command()
+def interface(preset: str = "default", config: Path | None = None) -> None:
+    """Print the benchmark contract: inputs and measurements with unit and range."""
+    from flocktwin.testbed.house import interface_spec
+
+    spec = interface_spec(_config(preset, config, {}))
+    t = Table(title="flocktwin plant interface")
+    for c in ("kind", "name", "unit", "min", "max", "description"):
+        t.add_column(c)
+    for r in spec.as_table():
+        t.add_row(*(str(r[k]) for k in ("kind", "name", "unit", "min", "max", "description")))
+    console.print(t)
+
+
+@bench_app.command("plant")
+def bench_plant(
+    days: Annotated[float, typer.Option(help="Simulated days.")] = 42.0,
+    chunk_s: Annotated[float, typer.Option(help="Seconds per advance() call.")] = 3600.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Wall time and real-time factor of the plant at a 1-s step with all sensors."""
+    from flocktwin.bench import bench_plant as run
+
+    res = run(days=days, chunk_s=chunk_s)
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    console.print(_kpi_table("plant benchmark (one core)", res))
+
+
+def main() -> None:  # pragma: no cover
+    app()
