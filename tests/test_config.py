@@ -13,12 +13,7 @@ def test_presets_load():
     assert 300 <= d.equipment.heaters.capacity_kw <= 700  # hundreds of kW, sized for winter
     # 11 x 54-in fans at ~10.4 m3/s (25 Pa) through 42 m2: 2.5-3 m/s design tunnel speed
     tu = d.equipment.tunnel_fans
-    v = (
-        tu.count
-        * tu.free_air_flow_m3_s
-        * (1 - 25 / tu.shutoff_pressure_pa)
-        / d.geometry.tunnel_cross_section_m2
-    )
+    v = tu.count * tu.free_air_flow_m3_s * (1 - 25 / tu.shutoff_pressure_pa) / d.geometry.tunnel_cross_section_m2
     assert 2.5 <= v <= 3.0
 
 

@@ -46,9 +46,9 @@ def test_out_of_range_input_is_clipped_and_recorded(house):
 def test_bad_inputs_raise_named_errors(house):
     with pytest.raises(KeyError, match="unknown input 'fans'"):
         house.advance({"fans": 10.0}, 1.0)
-    with pytest.raises(ValueError, match="input 'heater'.*not finite"):
+    with pytest.raises(ValueError, match=r"input 'heater'.*not finite"):
         house.advance({"heater": math.nan}, 1.0)
-    with pytest.raises(ValueError, match="input 'inlet'.*not a number"):
+    with pytest.raises(ValueError, match=r"input 'inlet'.*not a number"):
         house.advance({"inlet": "open"}, 1.0)
     with pytest.raises(ValueError, match="multiple of the plant step"):
         house.advance({}, 1.5)
@@ -79,5 +79,5 @@ def test_truth_only_through_oracle(house):
     assert not hasattr(house.spec, "Z")
     o = house.oracle()
     zs = o.zone_state()
-    assert list(zs.columns)[0] == "t_air_c" and len(zs) == house.cfg.geometry.n_zones
+    assert next(iter(zs.columns)) == "t_air_c" and len(zs) == house.cfg.geometry.n_zones
     assert o.occupancy().sum() == pytest.approx(1.0)

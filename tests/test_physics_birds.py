@@ -1,5 +1,7 @@
 """Bird bioenergetics against CIGR (2002), Ross 308 objectives and Pedersen et al. (2008)."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -46,7 +48,7 @@ def test_sensible_heat_vanishes_below_body_temperature():
 
 def test_sensible_fraction_falls_with_temperature():
     f = [birds.cigr_sensible_per_hpu(t) / birds.cigr_total_per_hpu(t) for t in (10, 20, 30, 35)]
-    assert all(a > b for a, b in zip(f, f[1:], strict=False))
+    assert all(a > b for a, b in itertools.pairwise(f))
     assert f[1] == pytest.approx(0.519, abs=0.001)  # 518.8 / 1000
 
 

@@ -42,7 +42,7 @@ def test_dropout_stuck_drift_nan_spikes():
             "probability": 0.01,
         },
     ]
-    h, y = _run(faults)
+    _h, y = _run(faults)
     t = y.t / 3600.0
     w = (t >= 0.5) & (t < 0.75)
     assert np.all(np.isnan(y.column("temp_1")[w]))

@@ -37,7 +37,7 @@ def test_thermal_steady_state_matches_network_solution():
     h.advance(u, 40 * 86400.0)  # ground time constant ~4 d: 40 d is > 9 tau
     Z = h.oracle().zone_state()
     # hand calculation for a middle zone: air exchange plus the series paths to outdoors
-    dp, qsw, qtu, qside, qtun = ventilation_state(
+    _dp, qsw, _qtu, _qside, _qtun = ventilation_state(
         1.0 / 6.0,
         P.sw_n,
         P.sw_q0,
@@ -73,7 +73,7 @@ def test_co2_steady_state_mass_balance():
     u = {"heater": 60.0, "fan_sidewall": 100.0 / 6.0, "inlet": 20.0}
     h.advance(u, 3 * 86400.0)
     Z = h.oracle().zone_state()
-    dp, qsw, *_ = ventilation_state(
+    _dp, qsw, *_ = ventilation_state(
         1.0 / 6.0,
         P.sw_n,
         P.sw_q0,

@@ -15,9 +15,7 @@ from rich.table import Table
 
 from flocktwin.config import ConfigError, HouseConfig, load_config, load_preset, preset_names
 
-app = typer.Typer(
-    add_completion=False, help="flocktwin: broiler-house digital twin and testbed.", no_args_is_help=True
-)
+app = typer.Typer(add_completion=False, help="flocktwin: broiler-house digital twin and testbed.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print the figures the issues ask for.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 console = Console()
@@ -69,9 +67,7 @@ def _main(
 def simulate(
     preset: Annotated[str, typer.Option(help=f"Preset: {', '.join(preset_names())}.")] = "default",
     config: Annotated[Path | None, typer.Option(help="TOML file (may start with base = '<preset>').")] = None,
-    weather: Annotated[
-        str | None, typer.Option(help="'greensboro', 'synthetic' or a TMY2/TMY3/EPW path.")
-    ] = None,
+    weather: Annotated[str | None, typer.Option(help="'greensboro', 'synthetic' or a TMY2/TMY3/EPW path.")] = None,
     start: Annotated[str | None, typer.Option(help="Placement date, YYYY-MM-DD.")] = None,
     days: Annotated[float | None, typer.Option(help="Simulated days.")] = None,
     controller: Annotated[str, typer.Option(help="'rbc', 'curve' or package.module:Class.")] = "rbc",

@@ -23,9 +23,7 @@ class GeometryConfig(_Strict):
     length_m: float = Field(120.0, gt=10, le=300, description="House length along the tunnel axis. [m]")
     width_m: float = Field(15.0, gt=5, le=40, description="Inside width. [m]")
     sidewall_height_m: float = Field(2.4, gt=1.5, le=5, description="Side-wall height. [m]")
-    mean_height_m: float = Field(
-        3.3, gt=1.5, le=8, description="Mean inside height (volume / floor area). [m]"
-    )
+    mean_height_m: float = Field(3.3, gt=1.5, le=8, description="Mean inside height (volume / floor area). [m]")
     tunnel_cross_section_m2: float = Field(
         42.0, gt=5, le=200, description="Free cross-section for tunnel air speed. [m²]"
     )
@@ -47,14 +45,10 @@ class EnvelopeConfig(_Strict):
     wall_heat_capacity_kj_m2k: float = Field(
         20.0, gt=0, le=500, description="Side-wall areal heat capacity. [kJ/(m²·K)]"
     )
-    curtain_rsi: float = Field(
-        0.26, gt=0.01, le=5, description="Tunnel curtain (over the pads) RSI. [m²·K/W]"
-    )
+    curtain_rsi: float = Field(0.26, gt=0.01, le=5, description="Tunnel curtain (over the pads) RSI. [m²·K/W]")
     roof_solar_absorptance: float = Field(0.5, ge=0, le=1, description="Roof solar absorptance. [-]")
     wall_solar_absorptance: float = Field(0.4, ge=0, le=1, description="Wall solar absorptance. [-]")
-    h_inside_w_m2k: float = Field(
-        3.0, gt=0, le=30, description="Inside natural-convection coefficient. [W/(m²·K)]"
-    )
+    h_inside_w_m2k: float = Field(3.0, gt=0, le=30, description="Inside natural-convection coefficient. [W/(m²·K)]")
     h_inside_per_ms: float = Field(
         2.5, ge=0, le=20, description="Increase of inside coefficient per m/s air speed. [W/(m²·K)/(m/s)]"
     )
@@ -73,18 +67,14 @@ class FloorConfig(_Strict):
     """Litter bed and ground."""
 
     litter_depth_m: float = Field(0.08, gt=0.005, le=0.5, description="Litter depth. [m]")
-    litter_dry_density_kg_m3: float = Field(
-        140.0, gt=20, le=600, description="Litter dry bulk density. [kg/m³]"
-    )
+    litter_dry_density_kg_m3: float = Field(140.0, gt=20, le=600, description="Litter dry bulk density. [kg/m³]")
     litter_initial_moisture_wb: float = Field(
         0.25, ge=0.05, le=0.7, description="Initial litter moisture content, wet basis. [-]"
     )
     litter_conductivity_w_mk: float = Field(0.12, gt=0, le=2, description="Litter conductivity. [W/(m·K)]")
     soil_depth_m: float = Field(0.5, gt=0.05, le=3, description="Depth of the soil node. [m]")
     soil_conductivity_w_mk: float = Field(1.2, gt=0, le=5, description="Soil conductivity. [W/(m·K)]")
-    soil_heat_capacity_mj_m3k: float = Field(
-        2.0, gt=0, le=5, description="Soil volumetric heat capacity. [MJ/(m³·K)]"
-    )
+    soil_heat_capacity_mj_m3k: float = Field(2.0, gt=0, le=5, description="Soil volumetric heat capacity. [MJ/(m³·K)]")
     deep_ground_resistance_m2k_w: float = Field(
         1.0, gt=0, le=20, description="Resistance from soil node to the deep ground. [m²·K/W]"
     )
@@ -165,12 +155,8 @@ class PadConfig(_Strict):
         0.72, ge=0, le=1, description="Saturation efficiency at the design face velocity. [-]"
     )
     design_face_velocity_m_s: float = Field(1.78, gt=0.2, le=5, description="Design face velocity. [m/s]")
-    pressure_drop_pa: float = Field(
-        12.0, ge=0, le=100, description="Pad pressure drop at design velocity. [Pa]"
-    )
-    bleed_fraction: float = Field(
-        0.2, ge=0, le=2, description="Bleed-off water as a fraction of evaporation. [-]"
-    )
+    pressure_drop_pa: float = Field(12.0, ge=0, le=100, description="Pad pressure drop at design velocity. [Pa]")
+    bleed_fraction: float = Field(0.2, ge=0, le=2, description="Bleed-off water as a fraction of evaporation. [-]")
     pump_kw: float = Field(0.75, ge=0, le=20, description="Recirculation pump power at 100 %. [kW]")
     wetting_time_constant_s: float = Field(240.0, gt=0, le=3600, description="Pad wetting lag. [s]")
 
@@ -194,18 +180,14 @@ class FlockConfig(_Strict):
     birds_placed: int = Field(25_000, ge=100, le=200_000, description="Chicks placed. [-]")
     strain: Literal["ross308_as_hatched"] = "ross308_as_hatched"
     cycle_days: int = Field(42, ge=1, le=70, description="Cycle length. [d]")
-    heat_scale: float = Field(
-        1.0, gt=0.3, le=2.0, description="Multiplier on CIGR total heat (modern genetics ±). [-]"
-    )
+    heat_scale: float = Field(1.0, gt=0.3, le=2.0, description="Multiplier on CIGR total heat (modern genetics ±). [-]")
     dark_activity_factor: float = Field(
         0.75, gt=0.2, le=1.0, description="Heat production in the dark relative to light. [-]"
     )
     activity_sd: float = Field(0.06, ge=0, le=0.5, description="SD of the stochastic activity process. [-]")
     activity_tau_s: float = Field(1800.0, gt=1, le=86400, description="Activity correlation time. [s]")
     occupancy_tau_s: float = Field(1200.0, gt=1, le=86400, description="Flock redistribution time. [s]")
-    occupancy_temp_scale_k: float = Field(
-        2.0, gt=0.1, le=20, description="Temperature scale of zone preference. [K]"
-    )
+    occupancy_temp_scale_k: float = Field(2.0, gt=0.1, le=20, description="Temperature scale of zone preference. [K]")
     baseline_mortality_first_week_pct_d: float = Field(0.15, ge=0, le=5, description="[%/d]")
     baseline_mortality_pct_d: float = Field(0.06, ge=0, le=5, description="After day 7. [%/d]")
     lighting: list[tuple[int, float]] = Field(
@@ -322,9 +304,7 @@ class ScenarioConfig(_Strict):
     seed: int = Field(1, ge=0)
     step_s: float = Field(1.0, gt=0, le=2.0, description="Plant integration step. [s]")
     log_interval_s: float = Field(60.0, ge=1, le=3600, description="Truth/time-series log step. [s]")
-    control_interval_s: float = Field(
-        10.0, gt=0, le=3600, description="Default controller call interval. [s]"
-    )
+    control_interval_s: float = Field(10.0, gt=0, le=3600, description="Default controller call interval. [s]")
     initial_indoor_c: float = Field(30.0, ge=-20, le=40, description="Pre-heated house at placement. [°C]")
 
 

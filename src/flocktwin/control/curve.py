@@ -61,9 +61,7 @@ class CurveController(Controller):
         self.heat1 = h.brooder_count * h.brooder_kw if h.brooder_count else 0.5 * h.capacity_kw
         self.heat2 = h.capacity_kw
         self.temps = [s.name for s in context.spec.measurements if s.name.startswith("temp_")]
-        self.rhs = [
-            s.name for s in context.spec.measurements if s.name.startswith("rh_") and s.name != "rh_out"
-        ]
+        self.rhs = [s.name for s in context.spec.measurements if s.name.startswith("rh_") and s.name != "rh_out"]
 
     @staticmethod
     def _mean(y: Mapping[str, float], names: list[str]) -> float:

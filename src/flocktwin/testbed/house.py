@@ -59,8 +59,7 @@ def interface_spec(cfg: HouseConfig) -> InterfaceSpec:
             "%",
             0.0,
             100.0,
-            f"Tunnel fan capacity commanded; {eq.tunnel_fans.count} fans; the tunnel curtain "
-            "opens with the fans",
+            f"Tunnel fan capacity commanded; {eq.tunnel_fans.count} fans; the tunnel curtain opens with the fans",
         ),
         Signal("inlet", "%", 0.0, 100.0, "Side-wall inlet opening"),
         Signal("heater", "kW", 0.0, cap, "Heat output requested (brooders first, then forced-air)"),

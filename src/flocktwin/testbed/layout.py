@@ -26,9 +26,7 @@ ZONE_STATE_NAMES = (
 )
 
 # Global state
-G_T, G_MASS, G_ALIVE, G_ACT, G_FEED, G_CLUSTER, G_LOG_I, G_LOG_N, G_PAD_WET, G_DEAD, G_PANT, G_SAMPLE_I = (
-    range(12)
-)
+G_T, G_MASS, G_ALIVE, G_ACT, G_FEED, G_CLUSTER, G_LOG_I, G_LOG_N, G_PAD_WET, G_DEAD, G_PANT, G_SAMPLE_I = range(12)
 NG = 12
 
 # Actuators (positions are fractions of range; heater is a fraction of capacity)
@@ -36,9 +34,7 @@ A_SW, A_TU, A_IN, A_HT, A_PAD = range(5)
 NA = 5
 
 # Flow cache
-FC_SW, FC_TU, FC_IN, FC_DP, FC_QSW, FC_QTU, FC_QSIDE, FC_QTUN, FC_VALID, FC_TWB, FC_TWB_T, FC_STRESS = range(
-    12
-)
+FC_SW, FC_TU, FC_IN, FC_DP, FC_QSW, FC_QTU, FC_QSIDE, FC_QTUN, FC_VALID, FC_TWB, FC_TWB_T, FC_STRESS = range(12)
 NFC = 12
 
 # KPI accumulators (seconds, joules, kilograms)

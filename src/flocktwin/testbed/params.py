@@ -138,9 +138,7 @@ def sensor_channels(cfg: HouseConfig) -> list[tuple[str, int, float, str, Sensor
     ch.append(("t_out", S_TOUT, 0.0, "°C", s.temperature))
     ch.append(("rh_out", S_RHOUT, 0.0, "%", s.humidity))
     # static pressure transducer, +-1 Pa class
-    dp = SensorNoise(
-        bias_sd=0.5, bias_max=1.0, noise_sd=0.3, tau_s=1.0, resolution=0.1, range_min=0.0, range_max=250.0
-    )
+    dp = SensorNoise(bias_sd=0.5, bias_max=1.0, noise_sd=0.3, tau_s=1.0, resolution=0.1, range_min=0.0, range_max=250.0)
     ch.append(("static_pressure", S_DP, 0.0, "Pa", dp))
     return ch
 
@@ -191,8 +189,7 @@ def build_params(cfg: HouseConfig, p_atm: float, t_deep: float, rng: np.random.G
     c_litter = litter_dry * 1700.0 + litter_water * 4180.0
     c_ground = zone_floor * fl.soil_depth_m * fl.soil_heat_capacity_mj_m3k * 1e6
     g_lg = zone_floor / (
-        fl.litter_depth_m / (2 * fl.litter_conductivity_w_mk)
-        + fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk)
+        fl.litter_depth_m / (2 * fl.litter_conductivity_w_mk) + fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk)
     )
     g_gd = zone_floor / (fl.soil_depth_m / (2 * fl.soil_conductivity_w_mk) + fl.deep_ground_resistance_m2k_w)
     pads = eq.pads

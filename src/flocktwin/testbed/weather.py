@@ -156,9 +156,7 @@ def _roof_and_wall_irradiance(
     sides = [(ax + 90.0) % 360.0, (ax - 90.0) % 360.0]
 
     def poa(tilt: float, az: float) -> np.ndarray:
-        r = pvlib.irradiance.get_total_irradiance(
-            tilt, az, zen, azi, dni, ghi, dhi, albedo=0.2, model="isotropic"
-        )
+        r = pvlib.irradiance.get_total_irradiance(tilt, az, zen, azi, dni, ghi, dhi, albedo=0.2, model="isotropic")
         return np.nan_to_num(np.asarray(r["poa_global"], dtype=float), nan=0.0).clip(min=0.0)
 
     roof = 0.5 * (poa(geom.roof_pitch_deg, sides[0]) + poa(geom.roof_pitch_deg, sides[1]))
@@ -243,10 +241,7 @@ def load_weather(
         raise WeatherError(f"weather file {path} has missing temperature or humidity values")
     tzinfo = dt.timezone(dt.timedelta(hours=tz))
     times = pd.DatetimeIndex(
-        [
-            dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5)
-            for i in k
-        ]
+        [dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5) for i in k]
     )
     pressure = _pressure_pa(data, float(meta.get("altitude", 0.0)))
     log.info("weather %s: %d h from %s, p=%.0f Pa", path.name, n_hours, start, pressure)
@@ -295,10 +290,7 @@ def synthetic_weather(
     tz = round(cfg.synthetic_longitude / 15.0)
     tzinfo = dt.timezone(dt.timedelta(hours=tz))
     times = pd.DatetimeIndex(
-        [
-            dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5)
-            for i in k
-        ]
+        [dt.datetime(start.year, start.month, start.day, tzinfo=tzinfo) + dt.timedelta(hours=int(i) + 0.5) for i in k]
     )
     sp = pvlib.solarposition.get_solarposition(times, cfg.synthetic_latitude, cfg.synthetic_longitude)
     cs = pvlib.clearsky.haurwitz(sp["apparent_zenith"]).to_numpy().ravel()
