@@ -88,20 +88,20 @@ class FloorConfig(_Strict):
     litter_ph_per_day: float = Field(0.005, ge=-0.1, le=0.1, description="Litter pH drift per day. [1/d]")
     litter_ph_zone_sd: float = Field(0.15, ge=0, le=1, description="Zone-to-zone pH spread (SD). [-]")
     nh3_mass_transfer_m_h: float = Field(
-        3.5,
+        25.0,
         gt=0,
         le=100,
         description="Litter NH3 mass-transfer coefficient at 0.3 m/s (Liu: 1.1-27.6). [m/h]",
     )
     uric_mineralisation_per_d: float = Field(
-        0.25, gt=0, le=10, description="Uric-acid N mineralisation rate at 25 °C, 25 % MC. [1/d]"
+        0.10, gt=0, le=10, description="Uric-acid N mineralisation rate at 25 °C, 25 % MC. [1/d]"
     )
     tan_sorption_l_kg: float = Field(
         1.0, ge=0, le=20, description="Linear TAN sorption coefficient on litter (Liu Kf 0.56-4.48). [L/kg]"
     )
     built_up_litter: bool = Field(True, description="Re-used litter carries N from previous flocks.")
     initial_tan_g_m2: float = Field(
-        4.0, ge=0, le=200, description="Initial total ammoniacal N in built-up litter. [g N/m²]"
+        6.0, ge=0, le=200, description="Initial total ammoniacal N in built-up litter. [g N/m²]"
     )
     initial_uric_n_g_m2: float = Field(
         10.0, ge=0, le=500, description="Initial uric-acid N in built-up litter. [g N/m²]"

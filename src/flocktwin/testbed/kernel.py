@@ -147,6 +147,8 @@ RHO_CO2 = 1.84  # kg/m³ at 20 °C, 1 atm
 HOUSE_LEVEL_SENSIBLE = 0.83  # Pedersen & Thomsen (2000): house-level sensible ~17 % below animal level
 BIRD_TO_LITTER = 0.10  # share of bird sensible heat conducted to the litter
 FOOTPRINT_3KG = 0.045  # m² per 3 kg bird
+URIC_SHARE = 0.7  # uric-acid share of excreted N (Nahm 2003); the rest is slow organic N
+LITTER_SPEED_FACTOR = 0.3  # air speed at the litter surface relative to bird level
 
 
 @njit(cache=True)
@@ -376,7 +378,8 @@ def run_kernel(
                 ph = P.ph[z] + ph_age
                 water_eq = Z[LW, z] / 1000.0 + P.sorption_kd * Z[LD, z]
                 slow[SL_CS, z] = surface_gas_concentration(Z[TN, z] / water_eq, tl, ph)
-                slow[SL_KGA, z] = mass_transfer_coefficient(P.kg0, v[z]) * a_exp
+                # litter lies under the bird canopy: its surface sees ~30 % of the bird-level speed
+                slow[SL_KGA, z] = mass_transfer_coefficient(P.kg0, LITTER_SPEED_FACTOR * v[z]) * a_exp
                 slow[SL_KU, z] = uric_acid_rate(P.k_uric, tl, mc_wb)
             a_exp = slow[SL_AEXP, z]
             q_la = hin * a_exp * (tl - ta)
@@ -440,7 +443,7 @@ def run_kernel(
             dZ[NH3, z] = (advN + mixN + 1e6 * jn / rho_n) / V
             dZ[LW, z] = water_in - evap
             dZ[LD, z] = zfeed * P.manure_dm_per_feed
-            dZ[UN, z] = n_ex - ku * Z[UN, z]
+            dZ[UN, z] = URIC_SHARE * n_ex - ku * Z[UN, z]
             dZ[TN, z] = ku * Z[UN, z] - jn * (M_N / M_NH3)
 
             # boundary fluxes for the conservation checks
@@ -460,7 +463,7 @@ def run_kernel(
             bal[B_C_SRC] += dt * (co2_a + co2_m + co2_comb)
             bal[B_N_VENT] += dt * advN * 1e-6
             bal[B_N_EMIT_M3] += dt * jn / rho_n
-            bal[B_N_EXCR] += dt * n_ex
+            bal[B_N_EXCR] += dt * URIC_SHARE * n_ex
             bal[B_N_EMIT_KGN] += dt * jn * (M_N / M_NH3)
 
         # --- integrate zone states

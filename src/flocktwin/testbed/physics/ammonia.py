@@ -52,8 +52,13 @@ def surface_gas_concentration(tan_aq_kg_n_m3, t_c, ph):
 
 @njit(cache=True)
 def mass_transfer_coefficient(k0_m_s, air_speed_m_s):
-    """Surface NH3 mass-transfer coefficient, K_G = k0 (v / 0.3 m/s)**0.8. [m/s]"""
-    return k0_m_s * (max(air_speed_m_s, 0.05) / 0.3) ** 0.8
+    """Surface NH3 mass-transfer coefficient. [m/s]
+
+    K_G = k0 [0.5 + 0.5 (v / 0.3 m/s)**0.8]: a forced-convection term (boundary-layer
+    exponent 0.8) on top of a floor from free convection and bird activity, so that
+    transfer does not vanish in still winter air. k0 is K_G at v = 0.3 m/s.
+    """
+    return k0_m_s * (0.5 + 0.5 * (max(air_speed_m_s, 0.0) / 0.3) ** 0.8)
 
 
 @njit(cache=True)
@@ -72,11 +77,11 @@ def ppm_to_kg_m3(ppm, t_c, p_pa):
 def uric_acid_rate(k0_per_s, t_c, moisture_wb):
     """First-order uric-acid mineralisation rate.
 
-    Q10 = 2 about 25 °C; logistic rise with litter moisture around 25 % wet basis
+    Q10 = 1.5 about 25 °C; logistic rise with litter moisture around 25 % wet basis
     (Elliott & Collins 1982: release grows steeply with moisture).
 
     returns: rate. [1/s]
     """
-    f_t = 2.0 ** ((t_c - 25.0) / 10.0)
-    f_m = 2.0 / (1.0 + np.exp(-(moisture_wb - 0.25) / 0.08))
+    f_t = 1.5 ** ((t_c - 25.0) / 10.0)
+    f_m = 2.0 / (1.0 + np.exp(-(moisture_wb - 0.25) / 0.12))
     return k0_per_s * f_t * f_m

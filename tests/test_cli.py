@@ -1,0 +1,81 @@
+"""The command line: simulate writes its files; bench prints JSON; user controllers plug in."""
+
+import json
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from flocktwin.cli import app
+from flocktwin.testbed.kpis import KPI_KEYS
+
+runner = CliRunner()
+
+
+def test_simulate_writes_outputs(tmp_path):
+    out = tmp_path / "run"
+    r = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--preset",
+            "default",
+            "--weather",
+            "greensboro",
+            "--start",
+            "2021-01-10",
+            "--days",
+            "0.5",
+            "--controller",
+            "rbc",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    k = json.loads((out / "kpis.json").read_text())
+    assert set(KPI_KEYS) <= set(k)
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    assert len(ts) == pytest.approx(12 * 60, abs=2)  # 1-minute resolution
+    for col in (
+        "true_t_bird_air_c",
+        "true_t_air_c_z1",
+        "true_nh3_ppm_z6",
+        "true_flow_m3_s",
+        "true_t_out_c",
+        "meas_temp_1",
+        "meas_nh3_2",
+        "u_heater",
+        "u_fan_tunnel",
+    ):
+        assert col in ts.columns
+    assert (out / "overview.png").stat().st_size > 10_000
+
+
+def test_simulate_bad_inputs_exit_2(tmp_path):
+    r = runner.invoke(app, ["simulate", "--days", "0.1", "--start", "2021-13-01", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "not a date" in r.output
+    r = runner.invoke(app, ["simulate", "--days", "0.1", "--controller", "nosuch", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "built-in name" in r.output
+    r = runner.invoke(app, ["simulate", "--days", "500", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "scenario.days" in r.output
+
+
+def test_user_controller_plugin(tmp_path):
+    out = tmp_path / "run"
+    r = runner.invoke(
+        app, ["simulate", "--days", "0.25", "--controller", "plugin_controller:HoldController", "--out", str(out)]
+    )
+    assert r.exit_code == 0, r.output
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    assert (ts["u_heater"].iloc[5:] == 123.0).all()
+
+
+def test_bench_plant_json():
+    r = runner.invoke(app, ["bench", "plant", "--days", "0.05", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["simulated_days"] == pytest.approx(0.05, rel=1e-3)
+    assert d["real_time_factor"] > 0 and d["sensor_samples"] > 4000
