@@ -60,16 +60,17 @@ def plot_overview(res: RunResult, path: Path) -> None:
     ax[3].axhline(cfg.welfare.nh3_max_ppm, color="r", ls="--", lw=0.8)
     ax[3].set_ylabel("NH3 ppm")
     ax[3].legend(loc="upper left", fontsize=7)
+    hourly = ts.rolling(60, min_periods=1, center=True)  # timer cycles would paint the panel solid
     for col, lab in (
         ("u_fan_sidewall", "side fans %"),
         ("u_fan_tunnel", "tunnel fans %"),
         ("u_inlet", "inlets %"),
         ("u_pad", "pads %"),
     ):
-        ax[4].plot(d, ts[col], lw=0.5, label=lab)
+        ax[4].plot(d, hourly[col].mean(), lw=0.7, label=lab)
     cap = max(cfg.equipment.heaters.capacity_kw, 1e-9)
-    ax[4].plot(d, 100.0 * ts["u_heater"] / cap, lw=0.5, label="heater % of capacity")
-    ax[4].set_ylabel("actuators %")
+    ax[4].plot(d, 100.0 * hourly["u_heater"].mean() / cap, lw=0.7, label="heater % of capacity")
+    ax[4].set_ylabel("actuators % (1-h mean)")
     ax[4].set_xlabel("flock age [d]")
     ax[4].legend(loc="upper right", fontsize=7, ncol=5)
     k = res.kpis
