@@ -88,7 +88,7 @@ class FloorConfig(_Strict):
     litter_ph_per_day: float = Field(0.005, ge=-0.1, le=0.1, description="Litter pH drift per day. [1/d]")
     litter_ph_zone_sd: float = Field(0.15, ge=0, le=1, description="Zone-to-zone pH spread (SD). [-]")
     nh3_mass_transfer_m_h: float = Field(
-        25.0,
+        10.0,
         gt=0,
         le=100,
         description="Litter NH3 mass-transfer coefficient at 0.3 m/s (Liu: 1.1-27.6). [m/h]",
