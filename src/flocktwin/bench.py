@@ -52,3 +52,53 @@ def bench_plant(days: float = 42.0, chunk_s: float = 3600.0, seed: int = 1) -> d
         "meets_goal": float(wall <= 10.0 * days / 42.0),
         **{k: float(v) if isinstance(v, int) else 0.0 for k, v in _machine().items() if k == "cpu_count"},
     }
+
+
+def bench_ekf(hours: float = 24.0, seed: int = 1) -> dict[str, float]:
+    """EKF predict+update cost at 1 Hz on testbed measurements (16 channels, 9 states)."""
+    import numpy as np
+
+    from flocktwin.testbed.weather import GHI
+    from flocktwin.twin.ekf import EKF, default_noise
+    from flocktwin.twin.observe import Observer, initial_state
+    from flocktwin.twin.params import nominal_params
+
+    cfg = load_preset("default", {"scenario": {"seed": seed}})
+    house = make_house(cfg)
+    names = [s.name for s in house.spec.measurements]
+    y = house.advance({"heater": 200.0, "fan_sidewall": 17.0, "inlet": 20.0}, hours * 3600.0)
+    p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
+    obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
+    U, W, Y = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
+    Qd, R, P0 = default_noise()
+
+    def make() -> EKF:
+        e = EKF(
+            x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed),
+            P=P0.copy(),
+            p=p,
+            Qd=Qd,
+            R=R,
+            groups=obs.groups,
+        )
+        e.init_offsets(Y[:60])
+        return e
+
+    make().run(U[:10], W[:10], Y[:10])  # compile or load the cache
+    best = np.inf
+    for _ in range(3):
+        e = make()
+        t0 = time.perf_counter()
+        e.run(U, W, Y)
+        best = min(best, time.perf_counter() - t0)
+    n = Y.shape[0]
+    us = 1e6 * best / n
+    return {
+        "samples": float(n),
+        "states": float(len(e.x)),
+        "channels": float(Y.shape[1]),
+        "us_per_step": us,
+        "goal_us_per_step": 5.0,
+        "meets_goal": float(us <= 5.0),
+        "seconds_for_42_days": us * 42 * 86400 / 1e6,
+    }

@@ -166,5 +166,20 @@ def bench_plant(
     console.print(_kpi_table("plant benchmark (one core)", res))
 
 
+@bench_app.command("ekf")
+def bench_ekf(
+    hours: Annotated[float, typer.Option(help="Hours of 1-Hz data to filter.")] = 24.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """EKF cost per 1-Hz predict+update on one core."""
+    from flocktwin.bench import bench_ekf as run
+
+    res = run(hours=hours)
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    console.print(_kpi_table("EKF benchmark (one core)", res))
+
+
 def main() -> None:  # pragma: no cover
     app()

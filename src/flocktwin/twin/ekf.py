@@ -1,0 +1,300 @@
+"""Extended Kalman filter for the twin at 1 Hz (filterpy style).
+
+Pure functions ``predict`` and ``update`` (numpy, Joseph-form covariance update) define
+the filter; ``run_ekf`` is the same filter compiled with numba for speed, processing one
+measurement group at a time: every healthy channel of a group (six T nodes, six RH
+nodes, two CO2, two NH3) is gated on its own innovation, and the accepted channels are
+fused as their mean with variance R/n, which equals sequential scalar updates because
+they share one output row. NaN samples are skipped per channel. A channel whose
+innovations fail the gate for most of a window is flagged faulty and excluded until it
+has passed the gate again for a full window.
+
+The augmented states (metabolic multiplier, envelope UA correction, NH3 emission rate)
+are random walks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from flocktwin import _jit  # noqa: F401
+from flocktwin.twin.layout import NX, NYG
+from flocktwin.twin.model import f, h, h_jacobian, jacobian_x
+
+
+# ----------------------------------------------------------------------------- pure functions
+def predict(
+    x: np.ndarray, P: np.ndarray, fx: np.ndarray, F: np.ndarray, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prediction: x = fx (the propagated state), P = F P F' + Q."""
+    return fx.copy(), F @ P @ F.T + Q
+
+
+def update(
+    x: np.ndarray, P: np.ndarray, y: np.ndarray, hx: np.ndarray, H: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement update with the Joseph form P = (I-KH) P (I-KH)' + K R K'.
+
+    Returns (x, P, innovation, innovation covariance)."""
+    nu = y - hx
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S.T, (P @ H.T).T).T
+    x = x + K @ nu
+    IKH = np.eye(P.shape[0]) - K @ H
+    P = IKH @ P @ IKH.T + K @ R @ K.T
+    return x, P, nu, S
+
+
+# ----------------------------------------------------------------------------- compiled filter
+@njit(cache=True)
+def _scalar_update(x, P, nu, Hrow, r, PH, K):
+    """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K'."""
+    n = x.shape[0]
+    s = r
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += P[i, j] * Hrow[j]
+        PH[i] = acc
+    for i in range(n):
+        s += Hrow[i] * PH[i]
+    for i in range(n):
+        K[i] = PH[i] / s
+        x[i] += K[i] * nu
+    # with the optimal gain the Joseph form reduces to P - K s K' up to rounding; we keep
+    # the full Joseph expression for robustness: P - K PH' - PH K' + K (h P h' + r) K'
+    hph = s - r
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P[i, j] - K[i] * PH[j] - PH[i] * K[j] + K[i] * K[j] * (hph + r)
+    return s
+
+
+@njit(cache=True)
+def _propagate_cov(P, A, Qd, dt, T1, n):
+    """P <- F P F' + Q with F = I + A dt, without forming F: P + dt (AP + PA') + dt² A P A'."""
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * P[k, j]
+            T1[i, j] = acc  # A P
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += T1[i, k] * A[j, k]  # (A P A')_ij
+            v = P[i, j] + dt * (T1[i, j] + T1[j, i]) + dt * dt * acc + Qd[i, j]
+            P[i, j] = v
+            P[j, i] = v
+
+
+@njit(cache=True)
+def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej, offs, tau_off, X_out, every):
+    """Run the EKF over the samples in ``Y``.
+
+    x, P: state and covariance (updated in place). U (N, NU), W (N, NW): inputs and
+    disturbances; Y (N, n_channels) measurements (NaN = missing); groups (n_channels,):
+    measurement group per channel; Qd (NX, NX) process noise per step; R (NYG,) channel
+    variances per group; gate: innovation gate in sigmas; window: samples for fault flags.
+    stats (NYG, 3): accumulated NIS, count, rejections per group. flags, rej: per-channel
+    fault flag and moving share of rejections. offs: per-channel slow offset from the
+    group (zone gradient, calibration) with time constant tau_off[group] [s]; the group's
+    mean offset is removed so the offsets never absorb common-mode model error.
+    X_out receives the estimate every ``every`` samples. Returns the rows written.
+    """
+    n_ch = Y.shape[1]
+    N = Y.shape[0]
+    n = x.shape[0]
+    A = np.zeros((n, n))
+    T1 = np.zeros((n, n))
+    PH = np.zeros(n)
+    K = np.zeros(n)
+    Hrow = np.zeros(n)
+    off_mean = np.zeros(NYG)
+    off_n = np.zeros(NYG)
+    dev = np.zeros(n_ch)
+    buf = np.zeros(n_ch)
+    rows = 0
+    for k in range(N):
+        jacobian_x(x, U[k], W[k], p, A)
+        fx = f(0.0, x, U[k], W[k], p)
+        for i in range(n):
+            x[i] += dt * fx[i]
+        _propagate_cov(P, A, Qd, dt, T1, n)
+        hx = h(x, p)
+        H = h_jacobian(x, p)
+        for g in range(NYG):
+            off_mean[g] = 0.0
+            off_n[g] = 0.0
+        for c in range(n_ch):
+            if not flags[c]:
+                off_mean[groups[c]] += offs[c]
+                off_n[groups[c]] += 1.0
+        for g in range(NYG):
+            if off_n[g] > 0:
+                off_mean[g] /= off_n[g]
+        for g in range(NYG):
+            # departures d_c: innovation minus the channel's own offset (zero-mean in the group)
+            s = R[g]
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += P[i, j] * H[g, j]
+                s += H[g, i] * acc
+            m = 0
+            for c in range(n_ch):
+                if groups[c] != g:
+                    continue
+                yv = Y[k, c]
+                dev[c] = np.nan if np.isnan(yv) else (yv - hx[g]) - (offs[c] - off_mean[g])
+                if not flags[c] and not np.isnan(dev[c]):
+                    buf[m] = dev[c]
+                    m += 1
+            # the consensus (median) of healthy channels is the reference for faults
+            cons = np.median(buf[:m]) if m > 0 else 0.0
+            lim_s = gate * np.sqrt(R[g])
+            nu_acc = 0.0
+            n_acc = 0.0
+            a_off = dt / tau_off[g]
+            for c in range(n_ch):
+                if groups[c] != g or np.isnan(dev[c]):
+                    continue
+                d = dev[c]
+                if m >= 3:
+                    bad = abs(d - cons) > 2.0 * lim_s
+                elif m == 2:
+                    # two channels cannot outvote each other: the one farther from the prediction loses
+                    bad = abs(d - cons) > lim_s and abs(d) > abs(2.0 * cons - d)
+                else:
+                    bad = d * d > gate * gate * s
+                rej[c] += ((1.0 if bad else 0.0) - rej[c]) / window
+                if bad:
+                    stats[g, 2] += 1.0
+                if rej[c] > 0.5:
+                    flags[c] = True
+                elif rej[c] < 0.05:
+                    flags[c] = False
+                # offsets learn only the departure from the consensus, never the common mode;
+                # a suspect channel keeps learning at a quarter rate so a changed gradient heals
+                if flags[c] or bad:
+                    offs[c] += 0.25 * a_off * (d - cons)
+                    continue
+                offs[c] += a_off * (d - cons)
+                nu_acc += d
+                n_acc += 1.0
+            if n_acc == 0.0:
+                continue
+            nu_m = nu_acc / n_acc
+            r = R[g] / n_acc
+            for i in range(n):
+                Hrow[i] = H[g, i]
+            s = _scalar_update(x, P, nu_m, Hrow, r, PH, K)
+            stats[g, 0] += nu_m * nu_m / s
+            stats[g, 1] += 1.0
+            hx = h(x, p)  # later groups see the updated state
+            H = h_jacobian(x, p)
+        if every > 0 and (k + 1) % every == 0 and rows < X_out.shape[0]:
+            for i in range(n):
+                X_out[rows, i] = x[i]
+                X_out[rows, n + i] = P[i, i]
+            rows += 1
+    return rows
+
+
+@dataclass
+class EKF:
+    """Thin stateful wrapper: holds x, P, tuning and fault flags; see :func:`run_ekf`."""
+
+    x: np.ndarray
+    P: np.ndarray
+    p: np.ndarray
+    Qd: np.ndarray
+    R: np.ndarray
+    groups: np.ndarray
+    dt: float = 1.0
+    gate: float = 4.0
+    window: int = 300
+    stats: np.ndarray = field(default_factory=lambda: np.zeros((NYG, 3)))
+    flags: np.ndarray | None = None
+    rej: np.ndarray | None = None
+    offs: np.ndarray | None = None
+    tau_off: np.ndarray = field(default_factory=lambda: np.array([10800.0, 10800.0, 172800.0, 172800.0]))
+
+    def __post_init__(self) -> None:
+        n = len(self.groups)
+        self.flags = np.zeros(n, dtype=np.bool_) if self.flags is None else self.flags
+        self.rej = np.zeros(n) if self.rej is None else self.rej
+        self.offs = np.zeros(n) if self.offs is None else self.offs
+
+    def init_offsets(self, Y: np.ndarray) -> None:
+        """Start each channel's offset at its mean departure from its group's mean."""
+        for g in range(NYG):
+            cols = np.nonzero(self.groups == g)[0]
+            if cols.size == 0:
+                continue
+            block = Y[:, cols]
+            dev = np.nanmean(block - np.nanmean(block, axis=1, keepdims=True), axis=0)
+            self.offs[cols] = np.nan_to_num(dev)
+
+    def run(self, U: np.ndarray, W: np.ndarray, Y: np.ndarray, every: int = 0) -> np.ndarray:
+        """Filter a block of samples; returns estimates (and variances) every ``every`` samples."""
+        n_out = Y.shape[0] // every if every > 0 else 0
+        X_out = np.zeros((max(n_out, 1), 2 * NX))
+        rows = run_ekf(
+            self.x,
+            self.P,
+            np.ascontiguousarray(U),
+            np.ascontiguousarray(W),
+            np.ascontiguousarray(Y),
+            self.groups,
+            self.p,
+            self.Qd,
+            self.R,
+            self.dt,
+            self.gate,
+            self.window,
+            self.stats,
+            self.flags,
+            self.rej,
+            self.offs,
+            self.tau_off,
+            X_out,
+            every,
+        )
+        return X_out[:rows]
+
+    def mean_nis(self) -> np.ndarray:
+        """Time-averaged normalised innovation squared per measurement group (1 dof each)."""
+        return self.stats[:, 0] / np.maximum(self.stats[:, 1], 1.0)
+
+
+def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Default tuning (Qd per step, R per channel of each group, P0).
+
+    Q reflects model error of a one-zone model of a six-zone house: air temperature
+    0.01 K/s, structure 0.002 K/s, gases and humidity their sensor-scale drift per
+    second, the biological multipliers ~2 %/h, the NH3 emission ~10 %/h. R adds the zone
+    gradient (representativeness) to the sensor noise.
+    """
+    from flocktwin.twin import layout as T
+
+    q = np.zeros(NX)
+    q[T.X_TA] = 0.01**2
+    q[T.X_TW] = 0.002**2
+    q[T.X_CO2] = 2.0**2
+    q[T.X_NH3] = 0.02**2
+    q[T.X_W] = 0.002**2
+    q[T.X_M] = 1e-12
+    q[T.X_MET] = 0.02**2 / 3600.0
+    q[T.X_UA] = 0.02**2 / 3600.0
+    q[T.X_GN] = 0.03**2 / 3600.0
+    Qd = np.diag(q * dt)
+    R = np.array([0.3**2, 1.5**2, 30.0**2, 0.6**2])
+    p0 = np.zeros(NX)
+    p0[T.X_TA], p0[T.X_TW], p0[T.X_CO2], p0[T.X_NH3], p0[T.X_W] = 0.5**2, 3.0**2, 200.0**2, 3.0**2, 0.5**2
+    p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.01**2, 0.2**2, 0.3**2, 0.1**2
+    return Qd, R, np.diag(p0)

@@ -1,0 +1,279 @@
+"""The twin's grey-box model: single-zone 3R2C thermal network plus mass balances.
+
+One dynamics contract, ``f(t, x, u, w, p) -> dx/dt`` (python-control style), with exact
+Jacobians ``A = df/dx``, ``B = df/du``, ``E = df/dw`` and the output map ``h(x, p)`` with
+``H = dh/dx``. Energy balance of the air:
+
+    C_a dT_a/dt = Q_met + Q_vent + Q_heat + Q_struct + Q_floor
+    Q_met   = theta_met n_b phi_s(m, T_a) a                (CIGR house-level sensible heat)
+    Q_vent  = rho c_p [Q_v (T_out - T_a) - Q_tu u_pad eta (T_out - T_wb)]
+    Q_struct = G_sa (T_w - T_a),  Q_floor = G_f (T_g - T_a)
+    C_w dT_w/dt = theta_ua G_os (T_out - T_w) + A_sol GHI - G_sa (T_w - T_a)
+
+with Q_v = e_v (q_sw u_sw + q_tu u_tu) + q_leak. Ventilation makes it bilinear. CO2, NH3
+and humidity follow V dc/dt = Q_v (c_in - c) + G. theta_met, theta_ua and the NH3
+emission rate are random-walk states for the EKF.
+
+Compiled with numba so the 1-Hz EKF costs microseconds; call the functions with numpy
+arrays from Python as well.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from flocktwin import _jit  # noqa: F401  (numba cache placement)
+from flocktwin.twin.layout import (
+    NU,
+    NW,
+    NX,
+    NYG,
+    P_BIRDS,
+    P_CA,
+    P_CO2_OUT,
+    P_CW,
+    P_GF,
+    P_GOS,
+    P_GSA,
+    P_HEAT_CO2,
+    P_HEAT_EFF,
+    P_HEAT_H2O,
+    P_PAD_ETA,
+    P_PATM,
+    P_QLEAK,
+    P_QSW,
+    P_QTU,
+    P_RHO,
+    P_RHO_NH3,
+    P_RHOCP,
+    P_SOL,
+    P_SURV,
+    P_TABLE,
+    P_TG,
+    P_V,
+    P_VENT_EFF,
+    U_HT,
+    U_PAD,
+    U_SW,
+    U_TU,
+    W_ACT,
+    W_AGE,
+    W_GHI,
+    W_TOUT,
+    W_TWB,
+    W_WOUT,
+    X_CO2,
+    X_GN,
+    X_M,
+    X_MET,
+    X_NH3,
+    X_TA,
+    X_TW,
+    X_UA,
+    X_W,
+    Y_CO2,
+    Y_NH3,
+    Y_RH,
+    Y_T,
+)
+
+CO2_HOUSE_M3_H_HPU = 0.180  # Pedersen et al. (2008), house level, birds >= 0.5 kg
+LATENT_J_G = 2450.0
+CP_OVER_HFG_G = 1006.0 / 2450.0  # g water per kg air per K of evaporative cooling
+
+
+@njit(cache=True)
+def _bio(x, w, p):
+    """Flock heat terms: (n_birds, hpu*activity, sensible/hpu, total/hpu, d sens/dT, d tot/dT)."""
+    age = w[W_AGE]
+    nb = p[P_BIRDS] * max(1.0 - p[P_SURV] * age, 0.0)
+    m = max(x[X_M], 0.01)
+    hpa = 10.62 * m**0.75 / 1000.0 * w[W_ACT]
+    t = x[X_TA]
+    tot = 1000.0 + 20.0 * (20.0 - t)
+    sens = 0.61 * tot - 0.228 * t * t
+    dsens = -12.2 - 0.456 * t
+    dtot = -20.0
+    if sens < 0.0:
+        sens = 0.0
+        dsens = 0.0
+    return nb, hpa, sens, tot, dsens, dtot
+
+
+@njit(cache=True)
+def _growth(age, p):
+    """Expected daily-table growth rate and its slope in age. [kg/s], [kg/s/d]"""
+    d = int(min(max(age, 0.0), 69.0))
+    g0 = p[P_TABLE + d + 1] - p[P_TABLE + d]
+    return g0 / 86400.0
+
+
+@njit(cache=True)
+def flows(u, p):
+    """Total and tunnel ventilation flow. [m³/s]"""
+    qtu = p[P_VENT_EFF] * p[P_QTU] * u[U_TU]
+    qv = p[P_VENT_EFF] * p[P_QSW] * u[U_SW] + qtu + p[P_QLEAK]
+    return qv, qtu
+
+
+@njit(cache=True)
+def f(t, x, u, w, p):
+    """Time derivative of the twin state. Units per state: see ``layout.STATE_UNITS`` per s."""
+    dx = np.zeros(NX)
+    qv, qtu = flows(u, p)
+    nb, hpa, sens, tot, _, _ = _bio(x, w, p)
+    th = x[X_MET]
+    dwb = w[W_TOUT] - w[W_TWB]
+    pad = u[U_PAD] * p[P_PAD_ETA]
+    q_met = th * nb * hpa * sens
+    q_heat = p[P_HEAT_EFF] * u[U_HT] * 1000.0
+    q_vent = p[P_RHOCP] * (qv * (w[W_TOUT] - x[X_TA]) - qtu * pad * dwb)
+    q_sa = p[P_GSA] * (x[X_TW] - x[X_TA])
+    q_f = p[P_GF] * (p[P_TG] - x[X_TA])
+    dx[X_TA] = (q_met + q_vent + q_heat + q_sa + q_f) / p[P_CA]
+    dx[X_TW] = (x[X_UA] * p[P_GOS] * (w[W_TOUT] - x[X_TW]) + p[P_SOL] * w[W_GHI] - q_sa) / p[P_CW]
+    V = p[P_V]
+    g_co2 = th * nb * hpa * tot / 1000.0 * CO2_HOUSE_M3_H_HPU / 3600.0 + u[U_HT] * 1000.0 * p[P_HEAT_CO2]
+    dx[X_CO2] = (qv * (p[P_CO2_OUT] - x[X_CO2]) + 1e6 * g_co2) / V
+    dx[X_NH3] = (-qv * x[X_NH3] + 1e3 * x[X_GN] / p[P_RHO_NH3]) / V
+    latent_g = th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0
+    dx[X_W] = (qv * (w[W_WOUT] - x[X_W]) + qtu * pad * dwb * CP_OVER_HFG_G + latent_g / p[P_RHO]) / V
+    dx[X_M] = _growth(w[W_AGE], p)
+    return dx
+
+
+@njit(cache=True)
+def jacobian_x(x, u, w, p, A):
+    """Fill A = df/dx in place (used by the EKF without allocating)."""
+    A[:, :] = 0.0
+    qv, _ = flows(u, p)
+    nb, hpa, sens, tot, dsens, dtot = _bio(x, w, p)
+    th = x[X_MET]
+    ca, cw, V, rcp = p[P_CA], p[P_CW], p[P_V], p[P_RHOCP]
+    m = max(x[X_M], 0.01)
+    dhpa_dm = 0.75 * hpa / m
+    A[X_TA, X_TA] = (th * nb * hpa * dsens - rcp * qv - p[P_GSA] - p[P_GF]) / ca
+    A[X_TA, X_TW] = p[P_GSA] / ca
+    A[X_TA, X_M] = th * nb * dhpa_dm * sens / ca
+    A[X_TA, X_MET] = nb * hpa * sens / ca
+    A[X_TW, X_TW] = (-x[X_UA] * p[P_GOS] - p[P_GSA]) / cw
+    A[X_TW, X_TA] = p[P_GSA] / cw
+    A[X_TW, X_UA] = p[P_GOS] * (w[W_TOUT] - x[X_TW]) / cw
+    k = CO2_HOUSE_M3_H_HPU / 3600.0 / 1000.0 * 1e6 / V
+    A[X_CO2, X_CO2] = -qv / V
+    A[X_CO2, X_TA] = th * nb * hpa * dtot * k
+    A[X_CO2, X_M] = th * nb * dhpa_dm * tot * k
+    A[X_CO2, X_MET] = nb * hpa * tot * k
+    A[X_NH3, X_NH3] = -qv / V
+    A[X_NH3, X_GN] = 1e3 / p[P_RHO_NH3] / V
+    kl = 1.0 / (LATENT_J_G * p[P_RHO] * V)
+    lat = tot - sens
+    dlat = dtot - dsens
+    A[X_W, X_W] = -qv / V
+    A[X_W, X_TA] = th * nb * hpa * dlat * kl
+    A[X_W, X_M] = th * nb * dhpa_dm * lat * kl
+    A[X_W, X_MET] = nb * hpa * lat * kl
+
+
+@njit(cache=True)
+def jacobians(t, x, u, w, p):
+    """Exact Jacobians (A, B, E) of :func:`f` at (x, u, w)."""
+    A = np.zeros((NX, NX))
+    jacobian_x(x, u, w, p, A)
+    B = np.zeros((NX, NU))
+    E = np.zeros((NX, NW))
+    qv, qtu = flows(u, p)
+    nb, hpa, sens, tot, _dsens, _dtot = _bio(x, w, p)
+    th = x[X_MET]
+    ca, cw, V, rcp = p[P_CA], p[P_CW], p[P_V], p[P_RHOCP]
+    dwb = w[W_TOUT] - w[W_TWB]
+    pad = u[U_PAD] * p[P_PAD_ETA]
+    ev = p[P_VENT_EFF]
+    B[X_TA, U_SW] = rcp * ev * p[P_QSW] * (w[W_TOUT] - x[X_TA]) / ca
+    B[X_TA, U_TU] = rcp * ev * p[P_QTU] * ((w[W_TOUT] - x[X_TA]) - pad * dwb) / ca
+    B[X_TA, U_HT] = p[P_HEAT_EFF] * 1000.0 / ca
+    B[X_TA, U_PAD] = -rcp * qtu * p[P_PAD_ETA] * dwb / ca
+    E[X_TA, W_TOUT] = rcp * (qv - qtu * pad) / ca
+    E[X_TA, W_TWB] = rcp * qtu * pad / ca
+    E[X_TA, W_ACT] = th * nb * hpa * sens / max(w[W_ACT], 1e-9) / ca
+    E[X_TA, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * sens / ca if nb > 0 else 0.0
+    E[X_TW, W_TOUT] = x[X_UA] * p[P_GOS] / cw
+    E[X_TW, W_GHI] = p[P_SOL] / cw
+    k = CO2_HOUSE_M3_H_HPU / 3600.0 / 1000.0 * 1e6 / V
+    dc = p[P_CO2_OUT] - x[X_CO2]
+    B[X_CO2, U_SW] = ev * p[P_QSW] * dc / V
+    B[X_CO2, U_TU] = ev * p[P_QTU] * dc / V
+    B[X_CO2, U_HT] = 1e6 * 1000.0 * p[P_HEAT_CO2] / V
+    E[X_CO2, W_ACT] = th * nb * hpa * tot * k / max(w[W_ACT], 1e-9)
+    E[X_CO2, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * tot * k if nb > 0 else 0.0
+    B[X_NH3, U_SW] = -ev * p[P_QSW] * x[X_NH3] / V
+    B[X_NH3, U_TU] = -ev * p[P_QTU] * x[X_NH3] / V
+    kl = 1.0 / (LATENT_J_G * p[P_RHO] * V)
+    lat = tot - sens
+    dw = w[W_WOUT] - x[X_W]
+    B[X_W, U_SW] = ev * p[P_QSW] * dw / V
+    B[X_W, U_TU] = ev * p[P_QTU] * (dw + pad * dwb * CP_OVER_HFG_G) / V
+    B[X_W, U_PAD] = qtu * p[P_PAD_ETA] * dwb * CP_OVER_HFG_G / V
+    B[X_W, U_HT] = 1000.0 * p[P_HEAT_H2O] * 1000.0 / (p[P_RHO] * V)
+    E[X_W, W_WOUT] = qv / V
+    E[X_W, W_TOUT] = qtu * pad * CP_OVER_HFG_G / V
+    E[X_W, W_TWB] = -qtu * pad * CP_OVER_HFG_G / V
+    E[X_W, W_ACT] = th * nb * hpa * lat * kl / max(w[W_ACT], 1e-9)
+    E[X_W, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * lat * kl if nb > 0 else 0.0
+    return A, B, E
+
+
+@njit(cache=True)
+def saturation_pressure(t_c):
+    """Magnus saturation pressure (twin's own, Alduchov & Eskridge 1996). [Pa]"""
+    return 610.94 * np.exp(17.625 * t_c / (t_c + 243.04))
+
+
+@njit(cache=True)
+def h(x, p):
+    """Model output per measurement group: (T [°C], RH [%], CO2 [ppm], NH3 [ppm])."""
+    y = np.zeros(NYG)
+    pw = p[P_PATM] * x[X_W] / (621.945 + x[X_W])
+    y[Y_T] = x[X_TA]
+    y[Y_RH] = 100.0 * pw / saturation_pressure(x[X_TA])
+    y[Y_CO2] = x[X_CO2]
+    y[Y_NH3] = x[X_NH3]
+    return y
+
+
+@njit(cache=True)
+def h_jacobian(x, p):
+    """H = dh/dx, shape (4, NX)."""
+    H = np.zeros((NYG, NX))
+    t = x[X_TA]
+    ps = saturation_pressure(t)
+    pw = p[P_PATM] * x[X_W] / (621.945 + x[X_W])
+    rh = 100.0 * pw / ps
+    H[Y_T, X_TA] = 1.0
+    H[Y_RH, X_TA] = -rh * 17.625 * 243.04 / (t + 243.04) ** 2
+    H[Y_RH, X_W] = 100.0 / ps * p[P_PATM] * 621.945 / (621.945 + x[X_W]) ** 2
+    H[Y_CO2, X_CO2] = 1.0
+    H[Y_NH3, X_NH3] = 1.0
+    return H
+
+
+@njit(cache=True)
+def rk4_step(t, x, u, w, p, dt):
+    """One classical Runge-Kutta step with u and w held."""
+    k1 = f(t, x, u, w, p)
+    k2 = f(t + 0.5 * dt, x + 0.5 * dt * k1, u, w, p)
+    k3 = f(t + 0.5 * dt, x + 0.5 * dt * k2, u, w, p)
+    k4 = f(t + dt, x + dt * k3, u, w, p)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@njit(cache=True)
+def simulate(x0, U, Wd, p, dt, t0=0.0):
+    """Nonlinear prediction: RK4 with U[k], Wd[k] held over step k. Returns states (n+1, NX)."""
+    n = U.shape[0]
+    X = np.zeros((n + 1, NX))
+    X[0] = x0
+    for k in range(n):
+        X[k + 1] = rk4_step(t0 + k * dt, X[k], U[k], Wd[k], p, dt)
+    return X

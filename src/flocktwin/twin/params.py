@@ -1,0 +1,86 @@
+"""Nominal twin parameters from the house's design data, as an engineer would derive them
+from blueprints and equipment sheets. Nothing here reads the testbed's internals; the
+twin must not import :mod:`flocktwin.testbed`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flocktwin.config.models import HouseConfig
+from flocktwin.twin import layout as T
+
+# Ross 308 as-hatched objectives (Aviagen 2022), kg at days 0, 7, ..., 56 (published table)
+_ROSS_DAYS = np.arange(0, 57, 7, dtype=float)
+_ROSS_KG = np.array([0.044, 0.213, 0.533, 1.012, 1.616, 2.296, 2.998, 3.681, 4.318])
+
+# Design rules the twin uses (documented in docs/twin.md)
+AIR_MASS_FACTOR = 2.0  # effective air capacitance = 2 x air (fittings, feeders, drinkers)
+H_INSIDE = 3.0  # W/m²K, natural convection inside
+H_OUTSIDE = 15.0  # W/m²K, design wind
+RATED_STATIC_PA = 25.0  # fans are rated at 0.1 in w.c.
+LEAKAGE_ACH = 0.1  # natural infiltration of a tight house, air changes per hour
+PROPANE_LHV = 46.35e6  # J/kg
+
+
+def ross_weight_table() -> np.ndarray:
+    """Daily expected body weight [kg], days 0..70 (log-linear between weekly objectives)."""
+    days = np.arange(T.N_TABLE, dtype=float)
+    w = np.exp(np.interp(days, _ROSS_DAYS, np.log(_ROSS_KG)))
+    late = days > 56
+    w[late] = _ROSS_KG[-1] + (_ROSS_KG[-1] - _ROSS_KG[-2]) / 7.0 * (days[late] - 56)
+    return w
+
+
+def nominal_params(cfg: HouseConfig, t_ground_c: float = 15.0, pressure_pa: float = 101325.0) -> np.ndarray:
+    """The twin's parameter vector for house ``cfg``.
+
+    t_ground_c: deep-ground temperature, e.g. the site's annual mean air temperature. [°C]
+    pressure_pa: site pressure. [Pa]
+    """
+    g, env, fl, eq = cfg.geometry, cfg.envelope, cfg.floor, cfg.equipment
+    p = np.zeros(T.NP)
+    floor = g.length_m * g.width_m
+    volume = floor * g.mean_height_m
+    rho = pressure_pa / (287.055 * 293.15)
+    rho_cp = rho * 1006.0
+    ceiling = floor / np.cos(np.radians(g.roof_pitch_deg))
+    walls = 2 * g.length_m * g.sidewall_height_m + 2 * g.width_m * g.mean_height_m
+    p[T.P_CA] = AIR_MASS_FACTOR * rho_cp * volume
+    p[T.P_CW] = (ceiling * env.ceiling_heat_capacity_kj_m2k + walls * env.wall_heat_capacity_kj_m2k) * 1e3
+    p[T.P_GOS] = ceiling / (env.ceiling_rsi + 1 / H_OUTSIDE) + walls / (env.wall_rsi + 1 / H_OUTSIDE)
+    p[T.P_GSA] = H_INSIDE * (ceiling + walls)
+    # floor: film, half the litter, soil to the deep ground
+    p[T.P_GF] = floor / (
+        1 / H_INSIDE
+        + fl.litter_depth_m / fl.litter_conductivity_w_mk
+        + fl.soil_depth_m / fl.soil_conductivity_w_mk
+        + fl.deep_ground_resistance_m2k_w
+    )
+    p[T.P_TG] = t_ground_c
+    p[T.P_RHOCP] = rho_cp
+    p[T.P_RHO] = rho
+    p[T.P_V] = volume
+    sw, tu = eq.sidewall_fans, eq.tunnel_fans
+    p[T.P_QSW] = sw.count * sw.free_air_flow_m3_s * (1 - RATED_STATIC_PA / sw.shutoff_pressure_pa)
+    p[T.P_QTU] = tu.count * tu.free_air_flow_m3_s * (1 - RATED_STATIC_PA / tu.shutoff_pressure_pa)
+    p[T.P_QLEAK] = LEAKAGE_ACH * volume / 3600.0
+    p[T.P_PAD_ETA] = eq.pads.saturation_efficiency
+    # sol-air: the roof's absorbed sun reaches the structure through the ceiling conductance
+    p[T.P_SOL] = env.roof_solar_absorptance * ceiling / (env.ceiling_rsi + 1 / H_OUTSIDE) / H_OUTSIDE
+    p[T.P_BIRDS] = cfg.flock.birds_placed
+    # propane: 3 mol CO2 (1.84 kg/m3) and 4 mol H2O per mol, per joule of heat
+    p[T.P_HEAT_CO2] = (3 * 44.01 / 44.10) / 1.84 / PROPANE_LHV
+    p[T.P_HEAT_H2O] = (4 * 18.015 / 44.10) / PROPANE_LHV
+    p[T.P_CO2_OUT] = cfg.weather.co2_outdoor_ppm
+    p[T.P_PATM] = pressure_pa
+    p[T.P_VENT_EFF] = 1.0
+    p[T.P_HEAT_EFF] = 1.0
+    p[T.P_RHO_NH3] = pressure_pa * 17.031e-3 / (8.314462618 * 293.15)
+    p[T.P_SURV] = 0.0007  # ~3 % mortality over 42 days
+    p[T.P_TABLE :] = ross_weight_table()
+    return p
+
+
+def param_dict(p: np.ndarray) -> dict[str, float]:
+    return {n: float(p[i]) for i, n in enumerate(T.PARAM_NAMES)}

@@ -1,0 +1,135 @@
+"""EKF: pure functions vs a textbook Kalman filter, compiled filter vs pure functions,
+missing data, fault detection and exclusion on the testbed."""
+
+import numpy as np
+import pytest
+
+from flocktwin.config import load_preset
+from flocktwin.testbed.house import make_house
+from flocktwin.testbed.weather import GHI
+from flocktwin.twin import layout as T
+from flocktwin.twin.ekf import EKF, default_noise, predict, update
+from flocktwin.twin.model import f, h, h_jacobian, jacobians
+from flocktwin.twin.observe import Observer, initial_state
+from flocktwin.twin.params import nominal_params
+
+
+def test_ekf_on_linear_model_equals_standard_kalman_filter():
+    rng = np.random.default_rng(0)
+    n, m = 4, 2
+    F = np.eye(n) + 0.1 * rng.standard_normal((n, n))
+    H = rng.standard_normal((m, n))
+    Q = 0.01 * np.eye(n)
+    R = 0.1 * np.eye(m)
+    x_e, P_e = np.zeros(n), np.eye(n)
+    x_k, P_k = np.zeros(n), np.eye(n)
+    for _ in range(50):
+        y = rng.standard_normal(m)
+        # EKF with a linear model: f(x) = F x, h(x) = H x
+        x_e, P_e = predict(x_e, P_e, F @ x_e, F, Q)
+        x_e, P_e, _, _ = update(x_e, P_e, y, H @ x_e, H, R)
+        # textbook KF (Kalman 1960), standard covariance form
+        x_k = F @ x_k
+        P_k = F @ P_k @ F.T + Q
+        K = P_k @ H.T @ np.linalg.inv(H @ P_k @ H.T + R)
+        x_k = x_k + K @ (y - H @ x_k)
+        P_k = (np.eye(n) - K @ H) @ P_k
+    # the Joseph form equals the standard form for the optimal gain; rounding only
+    np.testing.assert_allclose(x_e, x_k, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(P_e, P_k, rtol=1e-8, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def stream():
+    cfg = load_preset(
+        "default",
+        {
+            "sensors": {
+                "faults": [
+                    {"channel": "temp_4", "kind": "stuck", "start_h": 2.0, "duration_h": 10.0},
+                    {"channel": "temp_2", "kind": "drift", "start_h": 1.0, "duration_h": 11.0, "magnitude": 2.0},
+                    {
+                        "channel": "nh3_2",
+                        "kind": "spikes",
+                        "start_h": 1.0,
+                        "duration_h": 11.0,
+                        "magnitude": 40.0,
+                        "probability": 0.01,
+                    },
+                    {"channel": "rh_2", "kind": "nan", "start_h": 0.0, "duration_h": 12.0, "probability": 0.3},
+                ]
+            }
+        },
+    )
+    house = make_house(cfg, seed=4)
+    names = [s.name for s in house.spec.measurements]
+    vals, truth = [], []
+    for k in range(12 * 12):  # 12 h in 5-min blocks with changing heat and ventilation
+        u = {"heater": 250.0 if (k // 12) % 2 else 60.0, "fan_sidewall": 17.0 + 17.0 * ((k // 6) % 2), "inlet": 30.0}
+        y = house.advance(u, 300.0)
+        vals.append(y.values)
+        Z = house.oracle().zone_state()
+        truth.append([house.t, Z.t_air_c.mean(), Z.co2_ppm.mean(), Z.nh3_ppm.mean()])
+    v = np.vstack(vals)
+    p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
+    obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
+    t = np.arange(1, v.shape[0] + 1, dtype=float)
+    U, W, Y = obs.arrays(names, v, house.weather.at(t, GHI))
+    return cfg, p, obs, U, W, Y, np.array(truth)
+
+
+def _ekf(cfg, p, obs, Y, W):
+    Qd, R, P0 = default_noise()
+    e = EKF(
+        x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed), P=P0.copy(), p=p, Qd=Qd, R=R, groups=obs.groups
+    )
+    e.init_offsets(Y[:60])
+    return e
+
+
+def test_compiled_filter_agrees_with_pure_functions(stream):
+    cfg, p, obs, U, W, Y, _ = stream
+    e = _ekf(cfg, p, obs, Y, W)
+    x, P = e.x.copy(), e.P.copy()
+    e.gate = 1e6  # no gating: compare the pure update path
+    e.run(U[:200], W[:200], Y[:200])
+    Qd, R = e.Qd, e.R
+    offs = _ekf(cfg, p, obs, Y, W).offs.copy()
+    for k in range(200):
+        A, _, _ = jacobians(0.0, x, U[k], W[k], p)
+        x, P = predict(x, P, x + f(0.0, x, U[k], W[k], p), np.eye(T.NX) + A, Qd)
+        omean = np.array([offs[obs.groups == g].mean() for g in range(T.NYG)])
+        for g in range(T.NYG):
+            cols = np.nonzero(obs.groups == g)[0]
+            ok = cols[np.isfinite(Y[k, cols])]
+            if ok.size == 0:
+                continue
+            hx, H = h(x, p), h_jacobian(x, p)
+            d = (Y[k, ok] - hx[g]) - (offs[ok] - omean[g])
+            offs[ok] += (1.0 / e.tau_off[g]) * (d - np.median(d))
+            y = np.array([hx[g] + d.mean()])
+            x, P, _, _ = update(x, P, y, hx[g : g + 1], H[g : g + 1], np.array([[R[g] / ok.size]]))
+    # two implementations of one filter: agreement to rounding over 200 steps
+    np.testing.assert_allclose(e.x, x, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(e.P, P, rtol=1e-6, atol=1e-12)
+
+
+def test_faulty_sensors_flagged_estimate_stays_close(stream):
+    cfg, p, obs, U, W, Y, truth = stream
+    e = _ekf(cfg, p, obs, Y, W)
+    X = e.run(U, W, Y, every=300)
+    ch = list(obs.channels)
+    assert e.flags[ch.index("temp_4")]  # stuck
+    assert e.flags[ch.index("temp_2")]  # drifting at 2 K/h
+    # single spikes are rejected one by one without condemning the sensor
+    assert e.stats[T.Y_NH3, 2] >= 100 and not e.flags[ch.index("nh3_2")]
+    healthy = [c for c in ch if c not in ("temp_4", "temp_2")]
+    assert not any(e.flags[ch.index(c)] for c in healthy)
+    # the estimate follows the true house means despite the faults and 30 % NaN on rh_2;
+    # tolerance: one-zone twin against a six-zone house, plus sensor calibration offsets
+    err_t = X[-24:, T.X_TA] - truth[-24:, 1]
+    err_n = X[-24:, T.X_NH3] - truth[-24:, 3]
+    assert np.sqrt(np.mean(err_t**2)) < 0.5
+    assert np.sqrt(np.mean(err_n**2)) < 2.0
+    assert np.all(np.isfinite(X))
+    assert 0.0 < X[-1, T.X_MET] < 3.0 and 0.0 < X[-1, T.X_UA] < 10.0
