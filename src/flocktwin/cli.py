@@ -129,6 +129,52 @@ def simulate(
 
 
 @app.command()
+def shadow(
+    out: Annotated[Path, typer.Option(help="Output folder for accuracy.json.")] = Path("runs/shadow"),
+    preset: Annotated[str, typer.Option(help="Preset.")] = "default",
+    config: Annotated[Path | None, typer.Option(help="TOML file.")] = None,
+    calib_hours: Annotated[float, typer.Option(help="Hours of calibration data (flock A).")] = 1000.0,
+    test_hours: Annotated[float, typer.Option(help="Hours of unseen test data (flock B).")] = 500.0,
+    seed: Annotated[int, typer.Option(help="Seed of flock A (flock B uses seed+1).")] = 1,
+    quick: Annotated[bool, typer.Option(help="Short version: 240 h calibration, 96 h test.")] = False,
+) -> None:
+    """Phase 1: shadow-mode accuracy of the twin (1 h and 6 h ahead) while the RBC runs the house."""
+    from flocktwin.study.shadow import REFERENCE, accuracy_rows, run_shadow
+
+    cfg = _config(preset, config, {})
+    if quick:
+        calib_hours, test_hours = 240.0, 96.0
+    if calib_hours > cfg.flock.cycle_days * 24 or test_hours > cfg.flock.cycle_days * 24:
+        console.print(f"[red]error:[/red] calibration and test windows must fit in a {cfg.flock.cycle_days}-day flock")
+        raise typer.Exit(2)
+    with _progress() as prog:
+        task = prog.add_task("shadow mode", total=1.0)
+
+        def cb(stage: str, frac: float) -> None:
+            prog.update(task, description=stage, completed=frac)
+
+        report = run_shadow(cfg, calib_hours=calib_hours, test_hours=test_hours, seed=seed, progress=cb)
+        prog.update(task, completed=1.0)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "accuracy.json").write_text(json.dumps(report, indent=2))
+    t = Table(
+        title=f"Shadow-mode accuracy, unseen {test_hours:g} h after {calib_hours:g} h of calibration (seed {seed})"
+    )
+    for c in ("variant", "weather", "variable", "RMSE 1 h", "RMSE 6 h", "MAPE 1 h %", "MAPE 6 h %"):
+        t.add_column(c, justify="right" if c[0] in "RM" else "left")
+    for row in accuracy_rows(report):
+        t.add_row(row[0], row[1], row[2], *(f"{v:.3g}" for v in row[3:]))
+    console.print(t)
+    ref = REFERENCE
+    console.print(
+        f"reference design: T RMSE {ref['t_air_rmse_c']['physics_only']} (physics) -> "
+        f"{ref['t_air_rmse_c']['hybrid']} °C (hybrid), NH3 MAPE {ref['nh3_mape_pct']['physics_only']} -> "
+        f"{ref['nh3_mape_pct']['hybrid']} % (horizon not stated)"
+    )
+    console.print(f"wrote {out / 'accuracy.json'}")
+
+
+@app.command()
 def presets() -> None:
     """List the shipped presets."""
     for n in preset_names():

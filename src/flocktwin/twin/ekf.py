@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from flocktwin import _jit  # noqa: F401
-from flocktwin.twin.layout import NX, NYG
+from flocktwin.twin.layout import NX, NYG, X_GN, X_MET, X_UA, X_VE
 from flocktwin.twin.model import f, h, h_jacobian, jacobian_x
 
 
@@ -197,6 +197,11 @@ def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej
             stats[g, 1] += 1.0
             hx = h(x, p)  # later groups see the updated state
             H = h_jacobian(x, p)
+        # keep the augmented multipliers physical (projection onto their bounds)
+        x[X_MET] = min(max(x[X_MET], 0.3), 3.0)
+        x[X_UA] = min(max(x[X_UA], 0.2), 5.0)
+        x[X_GN] = max(x[X_GN], 0.0)
+        x[X_VE] = min(max(x[X_VE], 0.3), 3.0)
         if every > 0 and (k + 1) % every == 0 and rows < X_out.shape[0]:
             for i in range(n):
                 X_out[rows, i] = x[i]
@@ -277,8 +282,10 @@ def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     Q reflects model error of a one-zone model of a six-zone house: air temperature
     0.01 K/s, structure 0.002 K/s, gases and humidity their sensor-scale drift per
-    second, the biological multipliers ~2 %/h, the NH3 emission ~10 %/h. R adds the zone
-    gradient (representativeness) to the sensor noise.
+    second, the multipliers 0.5 %/h (they are parameters, not disturbances), the NH3
+    emission ~3 %/h, the bird weight and the heat residual are not estimated. R is the per-channel variance after the
+    channel's zone offset is removed (sensor noise plus residual gradient); it was set
+    so that the time-averaged NIS of each group is near 1 on a January RBC run.
     """
     from flocktwin.twin import layout as T
 
@@ -288,13 +295,17 @@ def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     q[T.X_CO2] = 2.0**2
     q[T.X_NH3] = 0.02**2
     q[T.X_W] = 0.002**2
-    q[T.X_M] = 1e-12
-    q[T.X_MET] = 0.02**2 / 3600.0
-    q[T.X_UA] = 0.02**2 / 3600.0
+    q[T.X_M] = 0.0  # weight follows the expected growth curve; only theta_met x m^0.75 is observable
+    q[T.X_MET] = 0.005**2 / 3600.0
+    q[T.X_UA] = 0.005**2 / 3600.0
     q[T.X_GN] = 0.03**2 / 3600.0
+    q[T.X_QD] = 0.0  # heat residual kept in the state for studies; inactive by default (overlaps theta_ua)
+    q[T.X_VE] = 0.005**2 / 3600.0
     Qd = np.diag(q * dt)
-    R = np.array([0.3**2, 1.5**2, 30.0**2, 0.6**2])
+    R = np.array([0.08**2, 0.6**2, 12.0**2, 0.35**2])
     p0 = np.zeros(NX)
     p0[T.X_TA], p0[T.X_TW], p0[T.X_CO2], p0[T.X_NH3], p0[T.X_W] = 0.5**2, 3.0**2, 200.0**2, 3.0**2, 0.5**2
-    p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.01**2, 0.2**2, 0.3**2, 0.1**2
+    p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.0, 0.2**2, 0.3**2, 0.1**2
+    p0[T.X_QD] = 0.0
+    p0[T.X_VE] = 0.2**2
     return Qd, R, np.diag(p0)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 # state x
-X_TA, X_TW, X_CO2, X_NH3, X_W, X_M, X_MET, X_UA, X_GN = range(9)
-NX = 9
+X_TA, X_TW, X_CO2, X_NH3, X_W, X_M, X_MET, X_UA, X_GN, X_QD, X_VE = range(11)
+NX = 11
 STATE_NAMES = (
     "t_air_c",
     "t_struct_c",
@@ -15,8 +15,10 @@ STATE_NAMES = (
     "theta_met",
     "theta_ua",
     "nh3_emission_g_s",
+    "heat_residual_kw",
+    "theta_vent",
 )
-STATE_UNITS = ("°C", "°C", "ppm", "ppm", "g/kg", "kg", "-", "-", "g/s")
+STATE_UNITS = ("°C", "°C", "ppm", "ppm", "g/kg", "kg", "-", "-", "g/s", "kW", "-")
 
 # inputs u (plant positions; fans, inlet and pad as fractions 0..1, heater in kW)
 U_SW, U_TU, U_IN, U_HT, U_PAD = range(5)
@@ -58,8 +60,9 @@ GROUP_PREFIX = ("temp_", "rh_", "co2_", "nh3_")
     P_HEAT_EFF,
     P_RHO_NH3,
     P_SURV,
-) = range(23)
-P_TABLE = 23
+    P_LAT,
+) = range(24)
+P_TABLE = 24
 N_TABLE = 71  # daily Ross weight table, days 0..70 [kg]
 NP = P_TABLE + N_TABLE
 PARAM_NAMES = (
@@ -86,4 +89,5 @@ PARAM_NAMES = (
     "heater_effectiveness",
     "rho_nh3",
     "survival_loss_per_d",
+    "latent_multiplier",
 )

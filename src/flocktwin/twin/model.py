@@ -11,8 +11,9 @@ Jacobians ``A = df/dx``, ``B = df/du``, ``E = df/dw`` and the output map ``h(x, 
     C_w dT_w/dt = theta_ua G_os (T_out - T_w) + A_sol GHI - G_sa (T_w - T_a)
 
 with Q_v = e_v (q_sw u_sw + q_tu u_tu) + q_leak. Ventilation makes it bilinear. CO2, NH3
-and humidity follow V dc/dt = Q_v (c_in - c) + G. theta_met, theta_ua and the NH3
-emission rate are random-walk states for the EKF.
+and humidity follow V dc/dt = Q_v (c_in - c) + G. theta_met, theta_ua, the NH3
+emission rate and an additive heat residual (unmodelled heat, e.g. litter and ground
+storage) are random-walk states for the EKF.
 
 Compiled with numba so the 1-Hz EKF costs microseconds; call the functions with numpy
 arrays from Python as well.
@@ -39,6 +40,7 @@ from flocktwin.twin.layout import (
     P_HEAT_CO2,
     P_HEAT_EFF,
     P_HEAT_H2O,
+    P_LAT,
     P_PAD_ETA,
     P_PATM,
     P_QLEAK,
@@ -68,9 +70,11 @@ from flocktwin.twin.layout import (
     X_M,
     X_MET,
     X_NH3,
+    X_QD,
     X_TA,
     X_TW,
     X_UA,
+    X_VE,
     X_W,
     Y_CO2,
     Y_NH3,
@@ -110,10 +114,12 @@ def _growth(age, p):
 
 
 @njit(cache=True)
-def flows(u, p):
-    """Total and tunnel ventilation flow. [m³/s]"""
-    qtu = p[P_VENT_EFF] * p[P_QTU] * u[U_TU]
-    qv = p[P_VENT_EFF] * p[P_QSW] * u[U_SW] + qtu + p[P_QLEAK]
+def flows(x, u, p):
+    """Total and tunnel ventilation flow, fan flow scaled by the calibrated effectiveness
+    and the EKF's ventilation multiplier. [m³/s]"""
+    ev = p[P_VENT_EFF] * x[X_VE]
+    qtu = ev * p[P_QTU] * u[U_TU]
+    qv = ev * p[P_QSW] * u[U_SW] + qtu + p[P_QLEAK]
     return qv, qtu
 
 
@@ -121,7 +127,7 @@ def flows(u, p):
 def f(t, x, u, w, p):
     """Time derivative of the twin state. Units per state: see ``layout.STATE_UNITS`` per s."""
     dx = np.zeros(NX)
-    qv, qtu = flows(u, p)
+    qv, qtu = flows(x, u, p)
     nb, hpa, sens, tot, _, _ = _bio(x, w, p)
     th = x[X_MET]
     dwb = w[W_TOUT] - w[W_TWB]
@@ -131,13 +137,13 @@ def f(t, x, u, w, p):
     q_vent = p[P_RHOCP] * (qv * (w[W_TOUT] - x[X_TA]) - qtu * pad * dwb)
     q_sa = p[P_GSA] * (x[X_TW] - x[X_TA])
     q_f = p[P_GF] * (p[P_TG] - x[X_TA])
-    dx[X_TA] = (q_met + q_vent + q_heat + q_sa + q_f) / p[P_CA]
+    dx[X_TA] = (q_met + q_vent + q_heat + q_sa + q_f + 1000.0 * x[X_QD]) / p[P_CA]
     dx[X_TW] = (x[X_UA] * p[P_GOS] * (w[W_TOUT] - x[X_TW]) + p[P_SOL] * w[W_GHI] - q_sa) / p[P_CW]
     V = p[P_V]
     g_co2 = th * nb * hpa * tot / 1000.0 * CO2_HOUSE_M3_H_HPU / 3600.0 + u[U_HT] * 1000.0 * p[P_HEAT_CO2]
     dx[X_CO2] = (qv * (p[P_CO2_OUT] - x[X_CO2]) + 1e6 * g_co2) / V
     dx[X_NH3] = (-qv * x[X_NH3] + 1e3 * x[X_GN] / p[P_RHO_NH3]) / V
-    latent_g = th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0
+    latent_g = p[P_LAT] * th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0
     dx[X_W] = (qv * (w[W_WOUT] - x[X_W]) + qtu * pad * dwb * CP_OVER_HFG_G + latent_g / p[P_RHO]) / V
     dx[X_M] = _growth(w[W_AGE], p)
     return dx
@@ -147,7 +153,7 @@ def f(t, x, u, w, p):
 def jacobian_x(x, u, w, p, A):
     """Fill A = df/dx in place (used by the EKF without allocating)."""
     A[:, :] = 0.0
-    qv, _ = flows(u, p)
+    qv, _ = flows(x, u, p)
     nb, hpa, sens, tot, dsens, dtot = _bio(x, w, p)
     th = x[X_MET]
     ca, cw, V, rcp = p[P_CA], p[P_CW], p[P_V], p[P_RHOCP]
@@ -157,6 +163,16 @@ def jacobian_x(x, u, w, p, A):
     A[X_TA, X_TW] = p[P_GSA] / ca
     A[X_TA, X_M] = th * nb * dhpa_dm * sens / ca
     A[X_TA, X_MET] = nb * hpa * sens / ca
+    A[X_TA, X_QD] = 1000.0 / ca
+    # ventilation multiplier: d(qv)/d(theta_vent) and d(qtu)/d(theta_vent)
+    dqv = p[P_VENT_EFF] * (p[P_QSW] * u[U_SW] + p[P_QTU] * u[U_TU])
+    dqt = p[P_VENT_EFF] * p[P_QTU] * u[U_TU]
+    dwb = w[W_TOUT] - w[W_TWB]
+    pad = u[U_PAD] * p[P_PAD_ETA]
+    A[X_TA, X_VE] = rcp * (dqv * (w[W_TOUT] - x[X_TA]) - dqt * pad * dwb) / ca
+    A[X_CO2, X_VE] = dqv * (p[P_CO2_OUT] - x[X_CO2]) / V
+    A[X_NH3, X_VE] = -dqv * x[X_NH3] / V
+    A[X_W, X_VE] = (dqv * (w[W_WOUT] - x[X_W]) + dqt * pad * dwb * CP_OVER_HFG_G) / V
     A[X_TW, X_TW] = (-x[X_UA] * p[P_GOS] - p[P_GSA]) / cw
     A[X_TW, X_TA] = p[P_GSA] / cw
     A[X_TW, X_UA] = p[P_GOS] * (w[W_TOUT] - x[X_TW]) / cw
@@ -167,7 +183,7 @@ def jacobian_x(x, u, w, p, A):
     A[X_CO2, X_MET] = nb * hpa * tot * k
     A[X_NH3, X_NH3] = -qv / V
     A[X_NH3, X_GN] = 1e3 / p[P_RHO_NH3] / V
-    kl = 1.0 / (LATENT_J_G * p[P_RHO] * V)
+    kl = p[P_LAT] / (LATENT_J_G * p[P_RHO] * V)
     lat = tot - sens
     dlat = dtot - dsens
     A[X_W, X_W] = -qv / V
@@ -183,13 +199,13 @@ def jacobians(t, x, u, w, p):
     jacobian_x(x, u, w, p, A)
     B = np.zeros((NX, NU))
     E = np.zeros((NX, NW))
-    qv, qtu = flows(u, p)
+    qv, qtu = flows(x, u, p)
     nb, hpa, sens, tot, _dsens, _dtot = _bio(x, w, p)
     th = x[X_MET]
     ca, cw, V, rcp = p[P_CA], p[P_CW], p[P_V], p[P_RHOCP]
     dwb = w[W_TOUT] - w[W_TWB]
     pad = u[U_PAD] * p[P_PAD_ETA]
-    ev = p[P_VENT_EFF]
+    ev = p[P_VENT_EFF] * x[X_VE]
     B[X_TA, U_SW] = rcp * ev * p[P_QSW] * (w[W_TOUT] - x[X_TA]) / ca
     B[X_TA, U_TU] = rcp * ev * p[P_QTU] * ((w[W_TOUT] - x[X_TA]) - pad * dwb) / ca
     B[X_TA, U_HT] = p[P_HEAT_EFF] * 1000.0 / ca
@@ -209,7 +225,7 @@ def jacobians(t, x, u, w, p):
     E[X_CO2, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * tot * k if nb > 0 else 0.0
     B[X_NH3, U_SW] = -ev * p[P_QSW] * x[X_NH3] / V
     B[X_NH3, U_TU] = -ev * p[P_QTU] * x[X_NH3] / V
-    kl = 1.0 / (LATENT_J_G * p[P_RHO] * V)
+    kl = p[P_LAT] / (LATENT_J_G * p[P_RHO] * V)
     lat = tot - sens
     dw = w[W_WOUT] - x[X_W]
     B[X_W, U_SW] = ev * p[P_QSW] * dw / V
@@ -277,3 +293,12 @@ def simulate(x0, U, Wd, p, dt, t0=0.0):
     for k in range(n):
         X[k + 1] = rk4_step(t0 + k * dt, X[k], U[k], Wd[k], p, dt)
     return X
+
+
+@njit(cache=True)
+def h_batch(X, p):
+    """:func:`h` for every row of X. (n, NYG)"""
+    out = np.zeros((X.shape[0], NYG))
+    for k in range(X.shape[0]):
+        out[k] = h(X[k], p)
+    return out

@@ -125,5 +125,6 @@ def initial_state(Y: np.ndarray, groups: np.ndarray, W: np.ndarray, p: np.ndarra
     x[T.X_M] = float(np.interp(age, np.arange(71.0), ross_weight_table()))
     x[T.X_MET] = 1.0
     x[T.X_UA] = 1.0
+    x[T.X_VE] = 1.0
     x[T.X_GN] = 0.031 * max(age, 1.0) * birds / 86400.0
     return x

@@ -78,6 +78,7 @@ def nominal_params(cfg: HouseConfig, t_ground_c: float = 15.0, pressure_pa: floa
     p[T.P_HEAT_EFF] = 1.0
     p[T.P_RHO_NH3] = pressure_pa * 17.031e-3 / (8.314462618 * 293.15)
     p[T.P_SURV] = 0.0007  # ~3 % mortality over 42 days
+    p[T.P_LAT] = 1.0  # multiplier on CIGR house-level moisture (calibrated)
     p[T.P_TABLE :] = ross_weight_table()
     return p
 
