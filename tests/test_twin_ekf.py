@@ -81,9 +81,14 @@ def stream():
 def _ekf(cfg, p, obs, Y, W):
     Qd, R, P0 = default_noise()
     e = EKF(
-        x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed), P=P0.copy(), p=p, Qd=Qd, R=R, groups=obs.groups
+        x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed),
+        P=P0.copy(),
+        p=p,
+        Qd=Qd,
+        R=R,
+        groups=obs.groups,
+        pos=obs.positions,
     )
-    e.init_offsets(Y[:60])
     return e
 
 
@@ -94,20 +99,16 @@ def test_compiled_filter_agrees_with_pure_functions(stream):
     e.gate = 1e6  # no gating: compare the pure update path
     e.run(U[:200], W[:200], Y[:200])
     Qd, R = e.Qd, e.R
-    offs = _ekf(cfg, p, obs, Y, W).offs.copy()
     for k in range(200):
         A, _, _ = jacobians(0.0, x, U[k], W[k], p)
         x, P = predict(x, P, x + f(0.0, x, U[k], W[k], p), np.eye(T.NX) + A, Qd)
-        omean = np.array([offs[obs.groups == g].mean() for g in range(T.NYG)])
         for g in range(T.NYG):
             cols = np.nonzero(obs.groups == g)[0]
             ok = cols[np.isfinite(Y[k, cols])]
             if ok.size == 0:
                 continue
             hx, H = h(x, p), h_jacobian(x, p)
-            d = (Y[k, ok] - hx[g]) - (offs[ok] - omean[g])
-            offs[ok] += (1.0 / e.tau_off[g]) * (d - np.median(d))
-            y = np.array([hx[g] + d.mean()])
+            y = np.array([Y[k, ok].mean()])
             x, P, _, _ = update(x, P, y, hx[g : g + 1], H[g : g + 1], np.array([[R[g] / ok.size]]))
     # two implementations of one filter: agreement to rounding over 200 steps
     np.testing.assert_allclose(e.x, x, rtol=1e-7, atol=1e-9)

@@ -80,8 +80,8 @@ def bench_ekf(hours: float = 24.0, seed: int = 1) -> dict[str, float]:
             Qd=Qd,
             R=R,
             groups=obs.groups,
+            pos=obs.positions,
         )
-        e.init_offsets(Y[:60])
         return e
 
     make().run(U[:10], W[:10], Y[:10])  # compile or load the cache

@@ -87,8 +87,8 @@ def _record_flock(
                     Qd=Qd,
                     R=R,
                     groups=obs.groups,
+                    pos=obs.positions,
                 )
-                ekf.init_offsets(Yk)
             ekf.run(Uk, Wk, Yk)
             X[k] = ekf.x
         if progress is not None and k % 600 == 0:

@@ -92,19 +92,54 @@ def _propagate_cov(P, A, Qd, dt, T1, n):
             P[j, i] = v
 
 
+FLATLINE_SAMPLES = 120  # identical repeats before a channel counts as stuck
+
+
 @njit(cache=True)
-def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej, offs, tau_off, X_out, every):
+def _loo_residual(c, g, groups, flags, yrow, pos):
+    """Residual of channel c against a straight line through the group's other healthy
+    channels along the house axis (spatial consistency); NaN if fewer than 3 others."""
+    n = 0
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    sxy = 0.0
+    for j in range(yrow.shape[0]):
+        if j == c or groups[j] != g or flags[j] or np.isnan(yrow[j]):
+            continue
+        n += 1
+        sx += pos[j]
+        sy += yrow[j]
+        sxx += pos[j] * pos[j]
+        sxy += pos[j] * yrow[j]
+    if n < 3:
+        return np.nan
+    den = n * sxx - sx * sx
+    b = (n * sxy - sx * sy) / den if den > 1e-12 else 0.0
+    a = (sy - b * sx) / n
+    return yrow[c] - (a + b * pos[c])
+
+
+@njit(cache=True)
+def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags, rej, last, same, X_out, every):
     """Run the EKF over the samples in ``Y``.
 
     x, P: state and covariance (updated in place). U (N, NU), W (N, NW): inputs and
-    disturbances; Y (N, n_channels) measurements (NaN = missing); groups (n_channels,):
-    measurement group per channel; Qd (NX, NX) process noise per step; R (NYG,) channel
-    variances per group; gate: innovation gate in sigmas; window: samples for fault flags.
-    stats (NYG, 3): accumulated NIS, count, rejections per group. flags, rej: per-channel
-    fault flag and moving share of rejections. offs: per-channel slow offset from the
-    group (zone gradient, calibration) with time constant tau_off[group] [s]; the group's
-    mean offset is removed so the offsets never absorb common-mode model error.
-    X_out receives the estimate every ``every`` samples. Returns the rows written.
+    disturbances; Y (N, n_channels) measurements (NaN = missing); groups, pos
+    (n_channels,): measurement group and position along the house [m] per channel; Qd
+    (NX, NX) process noise per step; R (NYG,) channel variances; gate: threshold in
+    sigmas; window: samples for fault flags. stats (NYG, 3): accumulated NIS, update
+    count, rejections per group. flags, rej: per-channel fault flag and moving share of
+    rejections. last, same: per-channel last value and count of identical repeats (a
+    live sensor's noise exceeds its resolution, so a long flat line means it is stuck).
+    X_out receives the estimate and variances every ``every`` samples. Returns the number
+    of rows written.
+
+    Faults: in groups of four or more channels a channel is rejected when it departs from
+    the straight line through the others along the house (zone gradients are smooth,
+    sensor faults are not); of a disagreeing pair, the channel farther from the
+    prediction is rejected; a lone channel is gated on its innovation; a flat line
+    longer than FLATLINE_SAMPLES is rejected whatever its value.
     """
     n_ch = Y.shape[1]
     N = Y.shape[0]
@@ -114,10 +149,7 @@ def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej
     PH = np.zeros(n)
     K = np.zeros(n)
     Hrow = np.zeros(n)
-    off_mean = np.zeros(NYG)
-    off_n = np.zeros(NYG)
-    dev = np.zeros(n_ch)
-    buf = np.zeros(n_ch)
+    cnt = np.zeros(NYG, dtype=np.int64)
     rows = 0
     for k in range(N):
         jacobian_x(x, U[k], W[k], p, A)
@@ -127,50 +159,53 @@ def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej
         _propagate_cov(P, A, Qd, dt, T1, n)
         hx = h(x, p)
         H = h_jacobian(x, p)
+        yrow = Y[k]
         for g in range(NYG):
-            off_mean[g] = 0.0
-            off_n[g] = 0.0
+            cnt[g] = 0
         for c in range(n_ch):
-            if not flags[c]:
-                off_mean[groups[c]] += offs[c]
-                off_n[groups[c]] += 1.0
+            if not flags[c] and not np.isnan(yrow[c]):
+                cnt[groups[c]] += 1
         for g in range(NYG):
-            if off_n[g] > 0:
-                off_mean[g] /= off_n[g]
-        for g in range(NYG):
-            # departures d_c: innovation minus the channel's own offset (zero-mean in the group)
             s = R[g]
             for i in range(n):
                 acc = 0.0
                 for j in range(n):
                     acc += P[i, j] * H[g, j]
                 s += H[g, i] * acc
-            m = 0
-            for c in range(n_ch):
-                if groups[c] != g:
-                    continue
-                yv = Y[k, c]
-                dev[c] = np.nan if np.isnan(yv) else (yv - hx[g]) - (offs[c] - off_mean[g])
-                if not flags[c] and not np.isnan(dev[c]):
-                    buf[m] = dev[c]
-                    m += 1
-            # the consensus (median) of healthy channels is the reference for faults
-            cons = np.median(buf[:m]) if m > 0 else 0.0
-            lim_s = gate * np.sqrt(R[g])
+            lim = gate * np.sqrt(R[g])
+            other = -1
+            if cnt[g] == 2:
+                for c in range(n_ch):
+                    if groups[c] == g and not flags[c] and not np.isnan(yrow[c]):
+                        other = c if other < 0 else other
             nu_acc = 0.0
             n_acc = 0.0
-            a_off = dt / tau_off[g]
             for c in range(n_ch):
-                if groups[c] != g or np.isnan(dev[c]):
+                if groups[c] != g or np.isnan(yrow[c]):
                     continue
-                d = dev[c]
-                if m >= 3:
-                    bad = abs(d - cons) > 2.0 * lim_s
-                elif m == 2:
-                    # two channels cannot outvote each other: the one farther from the prediction loses
-                    bad = abs(d - cons) > lim_s and abs(d) > abs(2.0 * cons - d)
+                nu = yrow[c] - hx[g]
+                bad = False
+                if yrow[c] == last[c]:
+                    same[c] += 1
                 else:
-                    bad = d * d > gate * gate * s
+                    same[c] = 0
+                    last[c] = yrow[c]
+                if cnt[g] >= 4 or (flags[c] and cnt[g] >= 3):
+                    r = _loo_residual(c, g, groups, flags, yrow, pos)
+                    bad = (not np.isnan(r)) and abs(r) > 2.0 * lim
+                elif cnt[g] == 2 or (flags[c] and cnt[g] == 1):
+                    # a pair cannot outvote itself: the one farther from the prediction loses
+                    mate = -1
+                    for j in range(n_ch):
+                        if j != c and groups[j] == g and not np.isnan(yrow[j]) and not flags[j]:
+                            mate = j
+                    if mate >= 0:
+                        nm = yrow[mate] - hx[g]
+                        bad = abs(nu - nm) > 2.0 * lim and abs(nu) > abs(nm)
+                else:
+                    bad = nu * nu > gate * gate * s
+                if same[c] > FLATLINE_SAMPLES:
+                    bad = True
                 rej[c] += ((1.0 if bad else 0.0) - rej[c]) / window
                 if bad:
                     stats[g, 2] += 1.0
@@ -178,13 +213,9 @@ def run_ekf(x, P, U, W, Y, groups, p, Qd, R, dt, gate, window, stats, flags, rej
                     flags[c] = True
                 elif rej[c] < 0.05:
                     flags[c] = False
-                # offsets learn only the departure from the consensus, never the common mode;
-                # a suspect channel keeps learning at a quarter rate so a changed gradient heals
                 if flags[c] or bad:
-                    offs[c] += 0.25 * a_off * (d - cons)
                     continue
-                offs[c] += a_off * (d - cons)
-                nu_acc += d
+                nu_acc += nu
                 n_acc += 1.0
             if n_acc == 0.0:
                 continue
@@ -220,30 +251,23 @@ class EKF:
     Qd: np.ndarray
     R: np.ndarray
     groups: np.ndarray
+    pos: np.ndarray | None = None
     dt: float = 1.0
     gate: float = 4.0
     window: int = 300
     stats: np.ndarray = field(default_factory=lambda: np.zeros((NYG, 3)))
     flags: np.ndarray | None = None
     rej: np.ndarray | None = None
-    offs: np.ndarray | None = None
-    tau_off: np.ndarray = field(default_factory=lambda: np.array([10800.0, 10800.0, 172800.0, 172800.0]))
+    last: np.ndarray | None = None
+    same: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.groups)
         self.flags = np.zeros(n, dtype=np.bool_) if self.flags is None else self.flags
         self.rej = np.zeros(n) if self.rej is None else self.rej
-        self.offs = np.zeros(n) if self.offs is None else self.offs
-
-    def init_offsets(self, Y: np.ndarray) -> None:
-        """Start each channel's offset at its mean departure from its group's mean."""
-        for g in range(NYG):
-            cols = np.nonzero(self.groups == g)[0]
-            if cols.size == 0:
-                continue
-            block = Y[:, cols]
-            dev = np.nanmean(block - np.nanmean(block, axis=1, keepdims=True), axis=0)
-            self.offs[cols] = np.nan_to_num(dev)
+        self.pos = np.arange(n, dtype=float) if self.pos is None else np.asarray(self.pos, dtype=float)
+        self.last = np.full(n, np.nan) if self.last is None else self.last
+        self.same = np.zeros(n, dtype=np.int64) if self.same is None else self.same
 
     def run(self, U: np.ndarray, W: np.ndarray, Y: np.ndarray, every: int = 0) -> np.ndarray:
         """Filter a block of samples; returns estimates (and variances) every ``every`` samples."""
@@ -256,6 +280,7 @@ class EKF:
             np.ascontiguousarray(W),
             np.ascontiguousarray(Y),
             self.groups,
+            self.pos,
             self.p,
             self.Qd,
             self.R,
@@ -265,8 +290,8 @@ class EKF:
             self.stats,
             self.flags,
             self.rej,
-            self.offs,
-            self.tau_off,
+            self.last,
+            self.same,
             X_out,
             every,
         )
@@ -283,9 +308,9 @@ def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Q reflects model error of a one-zone model of a six-zone house: air temperature
     0.01 K/s, structure 0.002 K/s, gases and humidity their sensor-scale drift per
     second, the multipliers 0.5 %/h (they are parameters, not disturbances), the NH3
-    emission ~3 %/h, the bird weight and the heat residual are not estimated. R is the per-channel variance after the
-    channel's zone offset is removed (sensor noise plus residual gradient); it was set
-    so that the time-averaged NIS of each group is near 1 on a January RBC run.
+    emission ~3 %/h; the bird weight and the heat residual are not estimated. R is the
+    per-channel variance of a sensor about the house mean (noise, calibration offset and
+    the spread of the zones it samples); the group mean enters with R/n.
     """
     from flocktwin.twin import layout as T
 
@@ -302,7 +327,7 @@ def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     q[T.X_QD] = 0.0  # heat residual kept in the state for studies; inactive by default (overlaps theta_ua)
     q[T.X_VE] = 0.005**2 / 3600.0
     Qd = np.diag(q * dt)
-    R = np.array([0.08**2, 0.6**2, 12.0**2, 0.35**2])
+    R = np.array([0.2**2, 1.5**2, 20.0**2, 0.5**2])
     p0 = np.zeros(NX)
     p0[T.X_TA], p0[T.X_TW], p0[T.X_CO2], p0[T.X_NH3], p0[T.X_W] = 0.5**2, 3.0**2, 200.0**2, 3.0**2, 0.5**2
     p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.0, 0.2**2, 0.3**2, 0.1**2

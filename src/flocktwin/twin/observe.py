@@ -42,6 +42,7 @@ class Observer:
 
     channels: tuple[str, ...]
     groups: np.ndarray
+    positions: np.ndarray
     heater_kw: float
     p_pa: float
     dark_factor: float
@@ -49,18 +50,26 @@ class Observer:
 
     @classmethod
     def for_config(cls, cfg: HouseConfig, names: Sequence[str], p_pa: float = 101325.0) -> Observer:
-        chans, groups = [], []
+        chans, groups, pos = [], [], []
+        where = {
+            "temp_": cfg.sensors.climate_positions_m,
+            "rh_": cfg.sensors.climate_positions_m,
+            "co2_": cfg.sensors.gas_positions_m,
+            "nh3_": cfg.sensors.gas_positions_m,
+        }
         for g, prefix in enumerate(T.GROUP_PREFIX):
             for n in names:
                 if n.startswith(prefix) and n != "rh_out":
                     chans.append(n)
                     groups.append(g)
+                    pos.append(where[prefix][int(n.rsplit("_", 1)[1]) - 1])
         dark = np.zeros(71)
         for d0, hrs in cfg.flock.lighting:
             dark[d0:] = hrs
         return cls(
             channels=tuple(chans),
             groups=np.array(groups, dtype=np.int64),
+            positions=np.array(pos, dtype=float),
             heater_kw=cfg.equipment.heaters.capacity_kw,
             p_pa=p_pa,
             dark_factor=cfg.flock.dark_activity_factor,
