@@ -20,7 +20,7 @@ def report():
 
 
 def test_report_structure(report):
-    assert set(report["variants"]) == {"physics_only", "calibrated", "calibrated_ekf"}
+    assert set(report["variants"]) == {"physics_only", "calibrated", "calibrated_ekf", "calibrated_ekf_state"}
     for by_w in report["variants"].values():
         assert set(by_w) == {"actual_weather", "forecast_weather"}
         for by_h in by_w.values():

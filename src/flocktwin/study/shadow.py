@@ -8,7 +8,11 @@ or a forecast with realistic error. Three variants:
 
 - ``physics_only``: nominal blueprint parameters, started from the measured means;
 - ``calibrated``: batch-calibrated parameters, started the same way;
-- ``calibrated_ekf``: calibrated parameters, started from the 1-Hz EKF's estimate.
+- ``calibrated_ekf``: calibrated parameters, started from the 1-Hz EKF's full estimate,
+  its augmented multipliers (metabolic heat, envelope UA, ventilation) and NH3 emission
+  included;
+- ``calibrated_ekf_state``: the EKF's physical state and NH3 emission with the
+  calibrated multipliers (a diagnostic of what the augmented states contribute).
 
 Scored against the true house-mean values (scoring code only).
 """
@@ -198,10 +202,18 @@ def run_shadow(
         )
         assert rec_b.X_ekf is not None
         x_ekf = rec_b.X_ekf[o - 1].copy()
+        # the EKF's multipliers track slowly and partly unobservably (CO2 production vs
+        # removal); the _state variant keeps its physical state and NH3 emission but the
+        # calibrated multipliers, to show what the multipliers contribute
+        x_ekf_state = x_ekf.copy()
+        x_ekf_state[T.X_MET] = cal.extra["met_multiplier"]
+        x_ekf_state[T.X_UA] = 1.0
+        x_ekf_state[T.X_VE] = 1.0
         for variant, x0, p in (
             ("physics_only", x_phys, p_nom),
             ("calibrated", x_cal, p_cal),
             ("calibrated_ekf", x_ekf, p_cal),
+            ("calibrated_ekf_state", x_ekf_state, p_cal),
         ):
             for wname, Wuse in (("actual_weather", seg.W), ("forecast_weather", Wf)):
                 Y = h_batch(simulate(x0, np.ascontiguousarray(seg.U), np.ascontiguousarray(Wuse), p, 60.0), p)
