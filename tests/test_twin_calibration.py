@@ -102,3 +102,16 @@ def test_co2_tracer_regression_gives_ventilation_effectiveness():
     # tolerance 3 %: CO2 noise differenced at 60 s
     assert r.theta[0] == pytest.approx(0.85, rel=0.03)
     assert r.theta[1] == pytest.approx(g_b, rel=0.05)
+
+
+@pytest.mark.slow
+def test_commissioning_on_the_testbed_recovers_ventilation():
+    from flocktwin.study.commissioning import run_commissioning
+
+    r = run_commissioning(load_preset("default"), days=3.0, seed=1)
+    # the CO2 tracer pins the ventilation: fitted effectiveness vs the truth's fan flow over
+    # the twin's nominal flow, within 5 % (sensor noise, zone gradients, infiltration)
+    assert r["fitted"]["vent_eff"] == pytest.approx(r["truth_effective"]["vent_flow_ratio"], rel=0.05)
+    # the blueprint envelope conductance is close to the truth's aggregate (within 30 %)
+    assert r["nominal"]["g_out"] == pytest.approx(r["truth_effective"]["envelope_ua_w_k"], rel=0.3)
+    assert all(np.isfinite(v) for v in r["fitted"].values())

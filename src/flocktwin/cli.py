@@ -175,6 +175,33 @@ def shadow(
 
 
 @app.command()
+def commission(
+    out: Annotated[Path, typer.Option(help="Output folder for commissioning.json.")] = Path("runs/commissioning"),
+    preset: Annotated[str, typer.Option(help="Preset.")] = "default",
+    config: Annotated[Path | None, typer.Option(help="TOML file.")] = None,
+    days: Annotated[float, typer.Option(help="Days of heater/fan excitation.")] = 3.0,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 1,
+) -> None:
+    """Commissioning: fit the twin's effective parameters from an excitation run on the testbed."""
+    from flocktwin.study.commissioning import run_commissioning
+
+    res = run_commissioning(_config(preset, config, {}), days=days, seed=seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "commissioning.json").write_text(json.dumps(res, indent=2))
+    t = Table(title=f"Commissioning ({days:g} d excitation, seed {seed})")
+    for c in ("parameter", "nominal", "fitted", "fitted/nominal"):
+        t.add_column(c, justify="left" if c == "parameter" else "right")
+    for k, v in res["fitted"].items():
+        t.add_row(k, f"{res['nominal'][k]:.4g}", f"{v:.4g}", f"{v / res['nominal'][k]:.3f}")
+    console.print(t)
+    console.print(
+        f"truth (scoring only): envelope UA {res['truth_effective']['envelope_ua_w_k']:.0f} W/K, "
+        f"fan flow / nominal {res['truth_effective']['vent_flow_ratio']:.3f}; fit RMSE {res['fit_rmse']}"
+    )
+    console.print(f"wrote {out / 'commissioning.json'}")
+
+
+@app.command()
 def presets() -> None:
     """List the shipped presets."""
     for n in preset_names():

@@ -1,0 +1,105 @@
+"""Commissioning: identify the twin's effective parameters on the testbed from a few days
+of deliberate excitation of heaters and fans in an (almost) empty house.
+
+The schedule steps the heater among 0/35/70/100 % and the side-wall fans among one to
+four fans every 2-4 h (a pseudo-random binary-like sequence, seeded). The twin is fitted
+by multiple-shooting least squares on 6-h segments. Scoring code then compares the
+fitted values with the truth's effective aggregates (envelope conductance, fan flow):
+the twin lumps a multi-zone house, so agreement is expected in order of magnitude for
+the envelope and closely for the tracer-determined ventilation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flocktwin.config.models import HouseConfig
+from flocktwin.testbed import layout as L
+from flocktwin.testbed.house import make_house
+from flocktwin.testbed.weather import GHI, WIND
+from flocktwin.twin import layout as T
+from flocktwin.twin.calibration import Segment, fit
+from flocktwin.twin.observe import Observer
+from flocktwin.twin.params import nominal_params, param_dict
+
+FITTED = ("c_air", "c_struct", "g_out", "g_struct_air", "g_floor", "vent_eff", "heater_eff")
+
+
+def commissioning_config(cfg: HouseConfig) -> HouseConfig:
+    """The same house, nearly empty: 100 birds, fresh litter."""
+    return cfg.model_copy(
+        update={
+            "flock": cfg.flock.model_copy(update={"birds_placed": 100}),
+            "floor": cfg.floor.model_copy(update={"built_up_litter": False}),
+        }
+    )
+
+
+def run_commissioning(cfg: HouseConfig, days: float = 3.0, seed: int = 1) -> dict:
+    cfg = commissioning_config(cfg)
+    house = make_house(cfg, seed)
+    rng = np.random.default_rng(seed + 500)
+    names = [s.name for s in house.spec.measurements]
+    obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
+    n_min = int(days * 1440)
+    U = np.zeros((n_min, T.NU))
+    W = np.zeros((n_min, T.NW))
+    Y = np.zeros((n_min + 1, T.NYG))
+    cap = cfg.equipment.heaters.capacity_kw
+    n_sw = max(cfg.equipment.sidewall_fans.count, 1)
+    y = house.advance({}, 1.0)
+    _, _, Y0 = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
+    for g in range(T.NYG):
+        Y[0, g] = np.nanmean(Y0[:, obs.groups == g])
+    k = 0
+    flows = []
+    while k < n_min:
+        hold = int(rng.integers(120, 240))
+        u = {
+            "heater": float(rng.choice([0.0, 0.35, 0.7, 1.0])) * cap,
+            "fan_sidewall": 100.0 * int(rng.integers(1, 5)) / n_sw,
+            "inlet": 40.0,
+            "fan_tunnel": 0.0,
+            "pad": 0.0,
+        }
+        for _ in range(min(hold, n_min - k)):
+            y = house.advance(u, 60.0)
+            Uk, Wk, Yk = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
+            U[k], W[k] = Uk.mean(axis=0), Wk.mean(axis=0)
+            for g in range(T.NYG):
+                Y[k + 1, g] = np.nanmean(Yk[:, obs.groups == g])
+            flows.append((house._fc[L.FC_QSW], U[k, T.U_SW]))  # scoring only
+            k += 1
+    p0 = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
+    segs = [Segment(U=U[s : s + 360], W=W[s : s + 360], Y=Y[s : s + 361]) for s in range(0, n_min - 360, 360)]
+    res = fit(segs, p0, names=FITTED, extras=("tw_fraction",), bounds_factor=10.0, max_nfev=100)
+    # truth effective aggregates (scoring code: reads the plant's parameters)
+    P = house.P
+    wind = float(np.mean(house.weather.hourly[: int(days * 24), WIND]))
+    hout = 5.7 + 3.8 * wind
+    ua_env = P.nz * (P.a_ceiling / (P.r_ceiling + 1 / hout) + P.a_wall / (P.r_wall + 1 / hout)) + float(P.g_end.sum())
+    q = np.array(flows)
+    on = q[:, 1] > 0
+    vent_truth = float(np.sum(q[on, 0]) / np.sum(q[on, 1] * p0[T.P_QSW]))
+    fitted = param_dict(res.p)
+    nominal = param_dict(p0)
+    return {
+        "fitted": {n: fitted[T.PARAM_NAMES[i]] for n, i in ((n, list(T.PARAM_NAMES).index(_pname(n))) for n in FITTED)},
+        "nominal": {n: nominal[_pname(n)] for n in FITTED},
+        "extra": res.extra,
+        "fit_rmse": res.rmse,
+        "truth_effective": {"envelope_ua_w_k": ua_env, "vent_flow_ratio": vent_truth},
+        "meta": {"days": days, "seed": seed, "segments": len(segs), "nfev": res.nfev, "start": str(cfg.scenario.start)},
+    }
+
+
+def _pname(short: str) -> str:
+    return {
+        "c_air": "c_air_j_k",
+        "c_struct": "c_struct_j_k",
+        "g_out": "g_out_struct_w_k",
+        "g_struct_air": "g_struct_air_w_k",
+        "g_floor": "g_floor_w_k",
+        "vent_eff": "vent_effectiveness",
+        "heater_eff": "heater_effectiveness",
+    }[short]
