@@ -8,9 +8,9 @@ from flocktwin.config import load_preset
 from flocktwin.testbed.house import make_house
 from flocktwin.testbed.weather import GHI
 from flocktwin.twin import layout as T
-from flocktwin.twin.ekf import EKF, default_noise, predict, update
+from flocktwin.twin.ekf import predict, update
 from flocktwin.twin.model import f, h, h_jacobian, jacobians
-from flocktwin.twin.observe import Observer, initial_state
+from flocktwin.twin.observe import Observer, start_ekf
 from flocktwin.twin.params import nominal_params
 
 
@@ -79,17 +79,7 @@ def stream():
 
 
 def _ekf(cfg, p, obs, Y, W):
-    Qd, R, P0 = default_noise()
-    e = EKF(
-        x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed),
-        P=P0.copy(),
-        p=p,
-        Qd=Qd,
-        R=R,
-        groups=obs.groups,
-        pos=obs.positions,
-    )
-    return e
+    return start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
 
 
 def test_compiled_filter_agrees_with_pure_functions(stream):

@@ -55,12 +55,12 @@ def bench_plant(days: float = 42.0, chunk_s: float = 3600.0, seed: int = 1) -> d
 
 
 def bench_ekf(hours: float = 24.0, seed: int = 1) -> dict[str, float]:
-    """EKF predict+update cost at 1 Hz on testbed measurements (16 channels, 9 states)."""
+    """EKF predict+update cost at 1 Hz on testbed measurements (16 channels, 11 states)."""
     import numpy as np
 
     from flocktwin.testbed.weather import GHI
-    from flocktwin.twin.ekf import EKF, default_noise
-    from flocktwin.twin.observe import Observer, initial_state
+    from flocktwin.twin.ekf import EKF
+    from flocktwin.twin.observe import Observer, start_ekf
     from flocktwin.twin.params import nominal_params
 
     cfg = load_preset("default", {"scenario": {"seed": seed}})
@@ -70,19 +70,9 @@ def bench_ekf(hours: float = 24.0, seed: int = 1) -> dict[str, float]:
     p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
     obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
     U, W, Y = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
-    Qd, R, P0 = default_noise()
 
     def make() -> EKF:
-        e = EKF(
-            x=initial_state(Y, obs.groups, W, p, cfg.flock.birds_placed),
-            P=P0.copy(),
-            p=p,
-            Qd=Qd,
-            R=R,
-            groups=obs.groups,
-            pos=obs.positions,
-        )
-        return e
+        return start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
 
     make().run(U[:10], W[:10], Y[:10])  # compile or load the cache
     best = np.inf

@@ -28,6 +28,10 @@ class RunResult:
 
     def timeseries(self) -> pd.DataFrame:
         truth = self.house.oracle().log().set_index("t_s")
+        nz = self.house.cfg.geometry.n_zones
+        # house means (zones have equal volume) next to the bird-level values
+        for block in ("t_air_c", "rh_pct", "co2_ppm", "nh3_ppm"):
+            truth[f"house_{block}"] = truth[[f"{block}_z{z + 1}" for z in range(nz)]].mean(axis=1)
         truth.columns = [f"true_{c}" for c in truth.columns]
         df = truth.join(self.sensors, how="left").join(self.inputs, how="left")
         start = pd.Timestamp(self.house.cfg.scenario.start)

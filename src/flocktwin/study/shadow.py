@@ -33,9 +33,9 @@ from flocktwin.testbed.house import make_house
 from flocktwin.testbed.weather import GHI
 from flocktwin.twin import layout as T
 from flocktwin.twin.calibration import Segment, fit, nominal_nh3_g_s, segment_start
-from flocktwin.twin.ekf import EKF, default_noise
+from flocktwin.twin.ekf import EKF
 from flocktwin.twin.model import h_batch, simulate
-from flocktwin.twin.observe import Observer, humidity_ratio_g_kg, initial_state
+from flocktwin.twin.observe import Observer, humidity_ratio_g_kg, start_ekf
 from flocktwin.twin.params import nominal_params, param_dict
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,6 @@ def _record_flock(
     X = np.zeros((n_min, T.NX)) if p_ekf is not None else None
     y = house.advance({}, 1.0)
     ekf: EKF | None = None
-    Qd, R, P0 = default_noise()
     for k in range(n_min):
         u = ctl.step(house.t, y.latest())
         y = house.advance(u, 60.0)
@@ -84,15 +83,7 @@ def _record_flock(
             Y[k, g] = np.nanmean(Yk[:, obs.groups == g])
         if p_ekf is not None and X is not None:
             if ekf is None:
-                ekf = EKF(
-                    x=initial_state(Yk, obs.groups, Wk, p_ekf, cfg.flock.birds_placed),
-                    P=P0.copy(),
-                    p=p_ekf,
-                    Qd=Qd,
-                    R=R,
-                    groups=obs.groups,
-                    pos=obs.positions,
-                )
+                ekf = start_ekf(obs, Yk, Wk, p_ekf, cfg.flock.birds_placed)
             ekf.run(Uk, Wk, Yk)
             X[k] = ekf.x
         if progress is not None and k % 600 == 0:

@@ -137,3 +137,13 @@ def initial_state(Y: np.ndarray, groups: np.ndarray, W: np.ndarray, p: np.ndarra
     x[T.X_VE] = 1.0
     x[T.X_GN] = 0.031 * max(age, 1.0) * birds / 86400.0
     return x
+
+
+def start_ekf(obs: Observer, Y: np.ndarray, W: np.ndarray, p: np.ndarray, birds: float):
+    """An EKF with the default tuning, started from the first samples of a stream."""
+    from flocktwin.twin.ekf import EKF, default_noise
+
+    Qd, R, P0 = default_noise()
+    return EKF(
+        x=initial_state(Y, obs.groups, W, p, birds), P=P0.copy(), p=p, Qd=Qd, R=R, groups=obs.groups, pos=obs.positions
+    )
