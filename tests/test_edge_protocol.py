@@ -132,7 +132,7 @@ def test_exactly_once_under_loss_duplication_and_reordering():
         rounds += 1
         batch = list(snd.unacked())
         rng.shuffle(batch)
-        for stream, seq, frame in batch:
+        for stream, _seq, frame in batch:
             if rng.random() < 0.15:  # lost
                 continue
             for _ in range(2 if rng.random() < 0.1 else 1):  # duplicated
