@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from flocktwin.edge.outbox import Outbox, OutboxFull
+from flocktwin.edge.outbox import Outbox, OutboxFullError
 from flocktwin.edge.protocol import Event, Kind, Receiver, decode, encode
 
 
@@ -49,7 +49,7 @@ def test_overflow_drops_lowest_priority_first_never_welfare(tmp_path):
     pr = [r.priority for r in ob.pending(limit=100)]
     assert pr.count(0) == 10 and pr.count(9) <= 10
     assert ob.dropped()[9] >= 5 and 0 not in ob.dropped()
-    with pytest.raises(OutboxFull):
+    with pytest.raises(OutboxFullError):
         for _ in range(30):
             ob.put("welfare", 0, int(Kind.EVENT), 3.0, _builder("welfare", 0))
     assert sum(1 for r in ob.pending(limit=1000) if r.priority == 0) >= 10  # none dropped

@@ -31,7 +31,7 @@ CREATE TABLE IF NOT EXISTS overflow_log (
 """
 
 
-class OutboxFull(RuntimeError):
+class OutboxFullError(RuntimeError):
     """Only welfare-critical records remain and the cap is reached; nothing was dropped."""
 
 
@@ -91,7 +91,7 @@ class Outbox:
                 (min(priority, 9) if priority > 0 else 1,),
             ).fetchone()
             if victim is None:
-                raise OutboxFull(
+                raise OutboxFullError(
                     f"outbox full ({used} bytes) with only records of priority "
                     f"<= {priority} left; a welfare record is never dropped"
                 )

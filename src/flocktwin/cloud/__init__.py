@@ -1,0 +1,1 @@
+"""Layer 5, the cloud: record store (SQLite default, PostgreSQL)."""

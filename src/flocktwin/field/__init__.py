@@ -1,0 +1,1 @@
+"""Layer 1, field protocols (Modbus TCP, OPC UA): planned."""
