@@ -202,6 +202,48 @@ def commission(
 
 
 @app.command()
+def study(
+    phase: Annotated[int, typer.Option(help="Study phase: 1 shadow-mode accuracy, 2 bandwidth.")] = 2,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/study"),
+    preset: Annotated[str, typer.Option(help="Preset.")] = "default",
+    days: Annotated[float, typer.Option(help="Phase 2: simulated days.")] = 7.0,
+    outage_h: Annotated[float, typer.Option(help="Phase 2: outage length in the connectivity-loss scenario.")] = 24.0,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 1,
+    quick: Annotated[bool, typer.Option(help="Short version (phase 2: 1 day, 6 h outage).")] = False,
+) -> None:
+    """The reference design's study. Phase 3 (the closed-loop MPC comparison) is not implemented yet."""
+    if phase == 1:
+        shadow(out=out, preset=preset, config=None, calib_hours=1000.0, test_hours=500.0, seed=seed, quick=quick)
+        return
+    if phase != 2:
+        console.print("[red]error:[/red] --phase must be 1 or 2 (phase 3 needs the MPC, not implemented yet)")
+        raise typer.Exit(2)
+    from flocktwin.study.bandwidth import run_bandwidth
+
+    cfg = _config(preset, None, {})
+    if quick:
+        days, outage_h = 1.0, 6.0
+    with _progress() as prog:
+        task = prog.add_task("phase 2: bandwidth", total=1.0)
+        rep = run_bandwidth(
+            cfg, days=days, seed=seed, outage_h=outage_h, progress=lambda f: prog.update(task, completed=f)
+        )
+        prog.update(task, completed=1.0)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bandwidth.json").write_text(json.dumps(rep, indent=2))
+    t = Table(title=f"Phase 2: bandwidth over {days:g} simulated days (seed {seed}, outage {outage_h:g} h)")
+    keys = ("mb_per_day", "records_sent", "records_lost", "duplicates", "control_continuity_pct")
+    t.add_column("scenario")
+    for k in keys:
+        t.add_column(k, justify="right")
+    for name, sc in rep["scenarios"].items():
+        t.add_row(name, *(f"{sc[k]:,.3g}" if isinstance(sc[k], float) else f"{sc[k]:,}" for k in keys))
+    console.print(t)
+    console.print("reference design: 5,400 -> 180 MB/day; our goal <= 18 MB/day for telemetry and events")
+    console.print(f"wrote {out / 'bandwidth.json'}")
+
+
+@app.command()
 def presets() -> None:
     """List the shipped presets."""
     for n in preset_names():

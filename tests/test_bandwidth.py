@@ -1,0 +1,35 @@
+"""Phase 2, short version: every record delivered exactly once, through loss and an
+outage, far under the bandwidth goal, with traces rebuilt within the error bound."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from flocktwin.cli import app
+
+pytestmark = pytest.mark.slow
+
+
+def test_phase2_quick(tmp_path):
+    r = CliRunner().invoke(app, ["study", "--phase", "2", "--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "bandwidth.json").read_text())
+    for name in ("edge_first", "naive_streaming", "connectivity_loss"):
+        sc = rep["scenarios"][name]
+        assert {"mb_per_day", "records_sent", "records_lost", "duplicates", "control_continuity_pct"} <= set(sc)
+        assert sc["control_continuity_pct"] == 100.0
+    for name in ("edge_first", "connectivity_loss"):
+        sc = rep["scenarios"][name]
+        assert sc["records_lost"] == 0 and sc["duplicates"] == 0 and sc["outbox_left"] == 0
+        assert sc["mb_per_day"] < 18.0  # the goal for telemetry and events
+        # the cloud rebuilds 1-min temperature within the swinging-door bound (half of 0.2 °C)
+        assert sc["temp_rebuild_max_err_c"] <= 0.1 + 1e-9
+    naive = rep["scenarios"]["naive_streaming"]
+    assert naive["records_lost"] > 0  # no store-and-forward: a 10 % lossy link loses samples
+    assert naive["mb_per_day"] > 100 * rep["scenarios"]["edge_first"]["mb_per_day"]
+
+
+def test_phase3_not_available_yet(tmp_path):
+    r = CliRunner().invoke(app, ["study", "--phase", "3", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "phase 3" in r.output
