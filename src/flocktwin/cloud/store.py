@@ -40,7 +40,7 @@ class CloudStore:
             self.ph = "%s"
         else:
             path = self.url.removeprefix("sqlite:///")
-            self.conn = sqlite3.connect(path, isolation_level=None)
+            self.conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.ph = "?"
         self._exec_ddl()
