@@ -1,0 +1,104 @@
+"""The shipped deployment broker config: no anonymous access, and farm A's credentials
+cannot publish into farm B's topics."""
+
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import paho.mqtt.client as mqtt
+import pytest
+
+pytestmark = pytest.mark.services
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "mosquitto"
+
+
+def _free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+@pytest.fixture
+def broker(tmp_path):
+    import os
+
+    if shutil.which("mosquitto") is None or shutil.which("mosquitto_passwd") is None:
+        if os.environ.get("CI"):
+            raise RuntimeError("CI needs mosquitto and mosquitto_passwd")
+        pytest.skip("no mosquitto on this machine")
+    port = _free_port()
+    pw = tmp_path / "passwd"
+    for user in ("cloud", "farm-a", "farm-b"):
+        args = ["mosquitto_passwd", "-b", str(pw), user, f"{user}-secret"]
+        if not pw.exists():
+            args.insert(1, "-c")
+        subprocess.run(args, check=True, capture_output=True)
+    conf = (DEPLOY / "mosquitto.conf").read_text()
+    conf = conf.replace("/etc/mosquitto/flocktwin.passwd", str(pw)).replace(
+        "/etc/mosquitto/flocktwin.acl", str(DEPLOY / "flocktwin.acl")
+    )
+    conf = conf.replace("listener 1883 127.0.0.1", f"listener {port} 127.0.0.1").replace(
+        "persistence true", "persistence false"
+    )
+    import getpass
+
+    # mosquitto started as root drops to user 'mosquitto', which cannot read pytest's tmp dir
+    conf += f"\nuser {getpass.getuser()}\n"
+    (tmp_path / "m.conf").write_text(conf)
+    p = subprocess.Popen(
+        ["mosquitto", "-c", str(tmp_path / "m.conf")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    for _ in range(100):
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            break
+        except OSError:
+            if p.poll() is not None:
+                raise RuntimeError(f"mosquitto exited: {p.stdout.read()}") from None
+            time.sleep(0.05)
+    yield port
+    p.kill()
+
+
+def _client(port, user, received=None):
+    c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=f"{user}-{time.monotonic_ns()}")
+    if user is not None:
+        c.username_pw_set(user, f"{user}-secret")
+    ok = threading.Event()
+    c.on_connect = lambda cl, u, f, rc, pr: ok.set() if not rc.is_failure else None
+    if received is not None:
+        c.on_message = lambda cl, u, m: received.append((m.topic, m.payload))
+    c.connect("127.0.0.1", port)
+    c.loop_start()
+    return c, ok
+
+
+def test_anonymous_refused(broker):
+    c, ok = _client(broker, None)
+    assert not ok.wait(2.0)
+    c.loop_stop()
+
+
+def test_farm_a_cannot_publish_to_farm_b(broker):
+    got = []
+    cloud, ok = _client(broker, "cloud", got)
+    assert ok.wait(5)
+    cloud.subscribe("flocktwin/+/up", qos=1)
+    time.sleep(0.3)
+    a, ok_a = _client(broker, "farm-a")
+    assert ok_a.wait(5)
+    a.publish("flocktwin/farm-b/up", b"forged", qos=1).wait_for_publish(5)
+    a.publish("flocktwin/farm-a/up", b"mine", qos=1).wait_for_publish(5)
+    t0 = time.monotonic()
+    while not got and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert ("flocktwin/farm-a/up", b"mine") in got
+    assert all(topic != "flocktwin/farm-b/up" for topic, _ in got)
+    a.loop_stop()
+    cloud.loop_stop()
