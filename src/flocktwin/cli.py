@@ -243,6 +243,76 @@ def study(
     console.print(f"wrote {out / 'bandwidth.json'}")
 
 
+def _hostport(broker: str) -> tuple[str, int]:
+    host, _, port = broker.rpartition(":")
+    if not host or not port.isdigit():
+        console.print(f"[red]error:[/red] --broker {broker!r} must be HOST:PORT")
+        raise typer.Exit(2)
+    return host, int(port)
+
+
+@app.command()
+def edge(
+    farm: Annotated[str, typer.Option(help="Farm id (also the broker username).")] = "farm-1",
+    broker: Annotated[str, typer.Option(help="MQTT broker HOST:PORT.")] = "127.0.0.1:1883",
+    outbox: Annotated[Path, typer.Option(help="Durable outbox (SQLite).")] = Path("edge-outbox.db"),
+    hours: Annotated[float, typer.Option(help="Simulated hours to run.")] = 24.0,
+    speed: Annotated[float, typer.Option(help="Simulated seconds per wall second.")] = 3600.0,
+    controller: Annotated[str, typer.Option(help="Local controller.")] = "curve",
+    preset: Annotated[str, typer.Option(help="Preset of the in-process house.")] = "default",
+    username: Annotated[str | None, typer.Option(help="Broker username.")] = None,
+    password: Annotated[str | None, typer.Option(help="Broker password.", envvar="FLOCKTWIN_MQTT_PASSWORD")] = None,
+) -> None:
+    """The edge gateway: local control of an in-process testbed house, store-and-forward to the cloud."""
+    from flocktwin.edge.gateway import run_gateway
+
+    host, port = _hostport(broker)
+    cfg = _config(preset, None, {})
+    st = run_gateway(
+        cfg,
+        farm,
+        outbox,
+        host,
+        port,
+        hours,
+        speed,
+        controller,
+        username,
+        password,
+        on_hour=lambda s: log.info("edge %s: hour %d, %d records", farm, s.hours, s.records),
+    )
+    console.print(
+        f"edge {farm}: {st.hours} h, {st.control_steps} control steps, {st.records} records, {st.flushed} publishes"
+    )
+
+
+@app.command()
+def cloud(
+    broker: Annotated[str, typer.Option(help="MQTT broker HOST:PORT.")] = "127.0.0.1:1883",
+    store: Annotated[str, typer.Option(help="SQLite path or postgresql://… URL.")] = "flocktwin-cloud.db",
+    duration: Annotated[float, typer.Option(help="Seconds to run (0 = until interrupted).")] = 0.0,
+    username: Annotated[str | None, typer.Option(help="Broker username.")] = None,
+    password: Annotated[str | None, typer.Option(help="Broker password.", envvar="FLOCKTWIN_MQTT_PASSWORD")] = None,
+) -> None:
+    """The cloud ingester: stores every farm's records exactly once and acknowledges them."""
+    import time
+
+    from flocktwin.cloud.store import CloudStore
+    from flocktwin.edge.mqtt import CloudMqtt
+
+    host, port = _hostport(broker)
+    c = CloudMqtt(lambda: CloudStore(store), host=host, port=port, username=username, password=password)
+    t0 = time.monotonic()
+    try:
+        while duration <= 0 or time.monotonic() - t0 < duration:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        c.close()
+    console.print(f"cloud: {c.ingested} records stored, {c.rejected} payloads rejected")
+
+
 @app.command()
 def presets() -> None:
     """List the shipped presets."""
@@ -298,3 +368,7 @@ def bench_ekf(
 
 def main() -> None:  # pragma: no cover
     app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
