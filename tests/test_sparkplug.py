@@ -140,9 +140,9 @@ def test_birth_and_death_over_mosquitto(tmp_path):
             time.sleep(0.05)
         kinds = [t.split("/")[2] for t, _ in got]
         assert kinds[:2] == ["NBIRTH", "NDATA"] and "NDEATH" in kinds
-        death = [p for t, p in got if "/NDEATH/" in t][0]
-        birth = [p for t, p in got if "/NBIRTH/" in t][0]
-        bd = lambda p: [m.value for m in decode_payload(p)[2] if m.name == "bdSeq"][0]  # noqa: E731
+        death = next(p for t, p in got if "/NDEATH/" in t)
+        birth = next(p for t, p in got if "/NBIRTH/" in t)
+        bd = lambda p: next(m.value for m in decode_payload(p)[2] if m.name == "bdSeq")  # noqa: E731
         assert bd(death) == bd(birth)
     finally:
         host.loop_stop()
