@@ -1,10 +1,18 @@
-"""Shared fixtures. Services: under CI (CI=true) tests marked 'services' use the real
-PostgreSQL/Mosquitto; elsewhere they use embedded defaults."""
+"""Shared fixtures.
+
+hypothesis is imported here, before any test starts a network thread: CPython 3.11.7 can
+fail with "AST constructor recursion depth mismatch" when pytest's assertion rewriter
+compiles a lazily imported module while another thread compiles code.
+
+Services: under CI (CI=true) tests marked 'services' use the real PostgreSQL and
+Mosquitto; elsewhere they use embedded defaults (SQLite, amqtt)."""
 
 from __future__ import annotations
 
 import datetime as dt
 
+import hypothesis.internal.conjecture.utils
+import hypothesis.vendor.pretty  # noqa: F401
 import numpy as np
 import pytest
 

@@ -31,7 +31,9 @@ def _broker(port, tmp_path):
     if shutil.which("mosquitto") is None:
         if os.environ.get("CI"):
             raise RuntimeError("CI needs the mosquitto binary")
-        pytest.skip("no mosquitto binary on this machine (the embedded amqtt default is not wired in yet)")
+        # killing and restarting a broker on one port needs a real broker process; the
+        # embedded default is exercised in test_embedded_broker.py through the fault proxy
+        pytest.skip("no mosquitto binary on this machine")
     conf = tmp_path / "mosquitto.conf"
     conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
     p = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -293,6 +293,7 @@ def cloud(
     duration: Annotated[float, typer.Option(help="Seconds to run (0 = until interrupted).")] = 0.0,
     username: Annotated[str | None, typer.Option(help="Broker username.")] = None,
     password: Annotated[str | None, typer.Option(help="Broker password.", envvar="FLOCKTWIN_MQTT_PASSWORD")] = None,
+    embedded_broker: Annotated[bool, typer.Option(help="Start an in-process MQTT broker (amqtt) at --broker.")] = False,
 ) -> None:
     """The cloud ingester: stores every farm's records exactly once and acknowledges them."""
     import time
@@ -301,6 +302,11 @@ def cloud(
     from flocktwin.edge.mqtt import CloudMqtt
 
     host, port = _hostport(broker)
+    emb = None
+    if embedded_broker:
+        from flocktwin.cloud.broker import EmbeddedBroker
+
+        emb = EmbeddedBroker(port, host)
     c = CloudMqtt(lambda: CloudStore(store), host=host, port=port, username=username, password=password)
     t0 = time.monotonic()
     try:
@@ -310,6 +316,8 @@ def cloud(
         pass
     finally:
         c.close()
+        if emb is not None:
+            emb.kill()
     console.print(f"cloud: {c.ingested} records stored, {c.rejected} payloads rejected")
 
 

@@ -10,8 +10,10 @@ in ``overflow_log``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import sqlite3
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,8 +47,22 @@ class PendingRecord:
     frame: bytes
 
 
+def _locked(fn):
+    """One connection is shared by the control loop and the network thread: serialise."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return fn(self, *args, **kwargs)
+
+    return wrapper
+
+
 class Outbox:
+    """Thread-safe: every method holds the outbox lock."""
+
     def __init__(self, path: str | Path, cap_bytes: int = 512 * 1024 * 1024) -> None:
+        self._lock = threading.RLock()
         self.path = str(path)
         self.cap_bytes = cap_bytes
         self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
@@ -54,9 +70,11 @@ class Outbox:
         self.db.execute("PRAGMA synchronous=FULL")
         self.db.executescript(SCHEMA)
 
+    @_locked
     def close(self) -> None:
         self.db.close()
 
+    @_locked
     def put(self, stream: str, priority: int, kind: int, created: float, build: Callable[[int], bytes]) -> int:
         """Assign the next seq of ``stream``, build the frame with it and store both in one
         transaction. Returns the seq."""
@@ -100,6 +118,7 @@ class Outbox:
             log.warning("outbox over its cap: dropped %s#%d (priority %d)", victim[0], victim[1], victim[2])
             used -= int(victim[3])
 
+    @_locked
     def pending(self, limit: int = 1000, max_priority: int = 9) -> list[PendingRecord]:
         rows = self.db.execute(
             "SELECT stream, seq, priority, kind, created, frame FROM records WHERE priority<=? "
@@ -111,6 +130,7 @@ class Outbox:
     def iter_pending(self) -> Iterator[PendingRecord]:
         yield from self.pending(limit=1 << 30)
 
+    @_locked
     def on_ack(self, ack: Ack) -> int:
         """Delete what the ack covers (watermark and selective acks). Returns the count."""
         cur = self.db.cursor()
@@ -124,17 +144,21 @@ class Outbox:
         cur.execute("COMMIT")
         return n
 
+    @_locked
     def count(self) -> int:
         return int(self.db.execute("SELECT COUNT(*) FROM records").fetchone()[0])
 
+    @_locked
     def size_bytes(self) -> int:
         return int(self.db.execute("SELECT COALESCE(SUM(size),0) FROM records").fetchone()[0])
 
+    @_locked
     def dropped(self) -> dict[int, int]:
         """Records dropped by the overflow policy, by priority."""
         rows = self.db.execute("SELECT priority, SUM(dropped) FROM overflow_log GROUP BY priority").fetchall()
         return {int(p): int(n) for p, n in rows}
 
+    @_locked
     def next_seq(self, stream: str) -> int:
         row = self.db.execute("SELECT next_seq FROM sequences WHERE stream=?", (stream,)).fetchone()
         return 0 if row is None else int(row[0])
