@@ -11,16 +11,10 @@ from pathlib import Path
 import paho.mqtt.client as mqtt
 import pytest
 
+from test_mqtt_sync import _free_port
+
 pytestmark = pytest.mark.services
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "mosquitto"
-
-
-def _free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 @pytest.fixture

@@ -40,13 +40,8 @@ def _pending(outbox):
         con.close()
 
 
-def test_kill_9_edge_during_outage_loses_nothing(tmp_path):
-    port = _free_port()
-    broker = _broker(port, tmp_path)
-    store = tmp_path / "cloud.db"
-    outbox = tmp_path / "edge.db"
-    cloud = _cli("cloud", "--broker", f"127.0.0.1:{port}", "--store", str(store), "--duration", "120")
-    edge = _cli(
+def _edge(port, outbox, hours, speed):
+    return _cli(
         "edge",
         "--farm",
         "farm-a",
@@ -55,10 +50,19 @@ def test_kill_9_edge_during_outage_loses_nothing(tmp_path):
         "--outbox",
         str(outbox),
         "--hours",
-        "200",
+        str(hours),
         "--speed",
-        "2000",
+        str(speed),
     )
+
+
+def test_kill_9_edge_during_outage_loses_nothing(tmp_path):
+    port = _free_port()
+    broker = _broker(port, tmp_path)
+    store = tmp_path / "cloud.db"
+    outbox = tmp_path / "edge.db"
+    cloud = _cli("cloud", "--broker", f"127.0.0.1:{port}", "--store", str(store), "--duration", "120")
+    edge = _edge(port, outbox, 200, 2000)
     try:
         t0 = time.monotonic()
         while _committed(outbox) < 60 and time.monotonic() - t0 < 60:
@@ -73,19 +77,7 @@ def test_kill_9_edge_during_outage_loses_nothing(tmp_path):
         before = _committed(outbox)
         assert _pending(outbox) > 0
         broker = _broker(port, tmp_path)
-        edge = _cli(
-            "edge",
-            "--farm",
-            "farm-a",
-            "--broker",
-            f"127.0.0.1:{port}",
-            "--outbox",
-            str(outbox),
-            "--hours",
-            "1",
-            "--speed",
-            "3600",
-        )
+        edge = _edge(port, outbox, 1, 3600)
         edge.wait(timeout=90)
         t1 = time.monotonic()
         while _pending(outbox) and time.monotonic() - t1 < 30:

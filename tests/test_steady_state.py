@@ -30,14 +30,9 @@ def _simple_house(t_out=0.0):
     return house_with(cfg, constant_weather(t_out=t_out, rh=50.0))
 
 
-def test_thermal_steady_state_matches_network_solution():
-    h = _simple_house(t_out=-10.0)
-    P = h.P
-    u = {"heater": 300.0, "fan_sidewall": 100.0 / 6.0, "inlet": 20.0}
-    h.advance(u, 40 * 86400.0)  # ground time constant ~4 d: 40 d is > 9 tau
-    Z = h.oracle().zone_state()
-    # hand calculation for a middle zone: air exchange plus the series paths to outdoors
-    _dp, qsw, _qtu, _qside, _qtun = ventilation_state(
+def _one_fan_flows(P):
+    """Static-pressure solution with one side-wall fan and inlets at 20 %."""
+    return ventilation_state(
         1.0 / 6.0,
         P.sw_n,
         P.sw_q0,
@@ -54,6 +49,16 @@ def test_thermal_steady_state_matches_network_solution():
         P.pad_k,
         P.rho,
     )
+
+
+def test_thermal_steady_state_matches_network_solution():
+    h = _simple_house(t_out=-10.0)
+    P = h.P
+    u = {"heater": 300.0, "fan_sidewall": 100.0 / 6.0, "inlet": 20.0}
+    h.advance(u, 40 * 86400.0)  # ground time constant ~4 d: 40 d is > 9 tau
+    Z = h.oracle().zone_state()
+    # hand calculation for a middle zone: air exchange plus the series paths to outdoors
+    _dp, qsw, _qtu, _qside, _qtun = _one_fan_flows(P)
     q_zone = qsw / P.nz
     hin = P.h_in0 + P.h_inv * 0.15
     hout = 5.7
@@ -73,23 +78,7 @@ def test_co2_steady_state_mass_balance():
     u = {"heater": 60.0, "fan_sidewall": 100.0 / 6.0, "inlet": 20.0}
     h.advance(u, 3 * 86400.0)
     Z = h.oracle().zone_state()
-    _dp, qsw, *_ = ventilation_state(
-        1.0 / 6.0,
-        P.sw_n,
-        P.sw_q0,
-        P.sw_dps,
-        P.sw_min,
-        0.0,
-        P.tu_n,
-        P.tu_q0,
-        P.tu_dps,
-        P.tu_min,
-        0.2 * P.inlet_cda + P.leak_cda,
-        0.0,
-        P.pad_area,
-        P.pad_k,
-        P.rho,
-    )
+    _dp, qsw, *_ = _one_fan_flows(P)
     # propane: 3 mol CO2 per mol, LHV 46.35 MJ/kg, CO2 at 1.84 kg/m3
     g_heat = 60e3 / 46.35e6 * (3 * 44.01 / 44.10) / 1.84
     m = h.G[L.G_MASS]
