@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import socket
 import threading
 import time
 
@@ -59,21 +58,16 @@ class EmbeddedBroker:
         if errors:
             self._loop.close()
             raise OSError(f"embedded broker failed to start: {errors[0]}")
-        for _ in range(100):
-            try:
-                socket.create_connection((self.host, self.port), timeout=0.2).close()
-                return
-            except OSError:
-                time.sleep(0.05)
-        raise RuntimeError(f"embedded broker not listening on {self.host}:{self.port}")
+        # Broker.start() returns once its listeners are bound; no probe connection needed
+        # (a bare TCP probe makes amqtt log an error)
 
     def kill(self) -> None:
         if self._broker is not None and self._loop.is_running():
             fut = asyncio.run_coroutine_threadsafe(self._broker.shutdown(), self._loop)
             try:
-                fut.result(5)
-            except Exception:  # shutting down anyway; a stuck session must not block the caller
-                log.warning("embedded broker did not shut down cleanly", exc_info=True)
+                fut.result(12)  # amqtt waits up to 5 s for its broadcast loop
+            except Exception as exc:  # shutting down anyway; a stuck session must not block the caller
+                log.warning("embedded broker did not shut down cleanly: %r", exc)
             self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(5)
 
