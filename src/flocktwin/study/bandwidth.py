@@ -6,7 +6,8 @@ events and hourly snapshots, writes them to the durable outbox and sends them ov
 simulated link (loss, latency, bandwidth, outages) to the cloud store, which acknowledges
 with its watermark. Scenarios:
 
-- ``edge_first``: cloud connected, edge-first records;
+- ``edge_first``: cloud connected, edge-first records, plus Sparkplug B live data (one
+  NDATA per minute with every signal's 1-min mean, QoS 0, counted in the total);
 - ``naive_streaming``: every 1-Hz sample sent as it comes (no store-and-forward) plus
   5-fps video from three cameras (counted analytically: a 2 Mbit/s link cannot carry it);
 - ``connectivity_loss``: edge-first with a 24-h outage.
@@ -31,6 +32,7 @@ from flocktwin.edge.link import OVERHEAD_BYTES, SimLink
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.protocol import Kind, decode, encode
 from flocktwin.edge.records import hour_records
+from flocktwin.edge.sparkplug import SparkplugNode
 from flocktwin.study.closed_loop import controller_context
 from flocktwin.testbed.house import make_house
 
@@ -77,10 +79,21 @@ def _run_edge_first(names, hours, days, seed, outages, workdir: Path, max_per_ti
     latencies = []
     n_records = 0
     dup_arrivals = 0
+    # live data: one Sparkplug NDATA per minute with every signal's 1-min mean (QoS 0)
+    spb = SparkplugNode("flocktwin", farm)
+    spb.connect(0)
+    spb.birth(dict.fromkeys(names, 0.0), 0)
+    live = SimLink(np.random.default_rng(seed + 2), outages=outages)
     events = 0
     horizon_ticks = int(days * 1440) + 6 * 1440  # run on after the data to drain the outbox
     for tick in range(horizon_ticks):
         t = tick * 60.0
+        if tick // 60 < len(hours):
+            ht, hv = hours[tick // 60]
+            k = tick % 60
+            means = np.nanmean(hv[k * 60 : (k + 1) * 60], axis=0)
+            _, payload, _, _ = spb.data({n: float(m) for n, m in zip(names, means, strict=True)}, int(t * 1000))
+            live.send(t, len(payload))
         if tick % 60 == 59 and tick // 60 < len(hours):
             ht, hv = hours[tick // 60]
             for stream, prio, kind, build in hour_records(farm, names, ht, hv, 0.0, state):
@@ -123,7 +136,9 @@ def _run_edge_first(names, hours, days, seed, outages, workdir: Path, max_per_ti
     # reconstruction fidelity: rebuild 1-min temperature traces from the stored histories
     fid = _fidelity(cloud, names, hours)
     res = {
-        "mb_per_day": (link_up.bytes_on_wire + link_down.bytes_on_wire) / 1e6 / days,
+        "mb_per_day": (link_up.bytes_on_wire + link_down.bytes_on_wire + live.bytes_on_wire) / 1e6 / days,
+        "history_mb_per_day": (link_up.bytes_on_wire + link_down.bytes_on_wire) / 1e6 / days,
+        "live_sparkplug_mb_per_day": live.bytes_on_wire / 1e6 / days,
         "records_sent": n_records,
         "records_lost": n_records - stored,
         "duplicates": int(stored - distinct),  # rows beyond one per (farm, stream, seq)
