@@ -25,6 +25,9 @@ def test_phase2_quick(tmp_path):
         assert sc["mb_per_day"] < 18.0  # the goal for telemetry and events
         # the cloud rebuilds 1-min temperature within the swinging-door bound (half of 0.2 °C)
         assert sc["temp_rebuild_max_err_c"] <= 0.1 + 1e-9
+    # soft sync: the cloud twin (hourly snapshots and means) stays within 5 % of the edge twin
+    for v in ("t_air", "co2", "nh3", "w"):
+        assert rep["soft_sync"]["sync_error"][v]["mean_pct"] < 5.0
     naive = rep["scenarios"]["naive_streaming"]
     assert naive["records_lost"] > 0  # no store-and-forward: a 10 % lossy link loses samples
     assert naive["mb_per_day"] > 100 * rep["scenarios"]["edge_first"]["mb_per_day"]

@@ -239,6 +239,12 @@ def study(
     for name, sc in rep["scenarios"].items():
         t.add_row(name, *(f"{sc[k]:,.3g}" if isinstance(sc[k], float) else f"{sc[k]:,}" for k in keys))
     console.print(t)
+    se = rep["soft_sync"]["sync_error"]
+    console.print(
+        "soft-sync error of the cloud twin vs the edge twin, 1 h ahead (mean %): "
+        + ", ".join(f"{k} {v['mean_pct']:.2f}" for k, v in se.items())
+        + " (goal < 5 %)"
+    )
     console.print("reference design: 5,400 -> 180 MB/day; our goal <= 18 MB/day for telemetry and events")
     console.print(f"wrote {out / 'bandwidth.json'}")
 

@@ -225,8 +225,12 @@ def run_bandwidth(
         mid = days * 86400.0 / 2.0
         c = _run_edge_first(names, hours, days, seed, [(mid - outage_h * 1800.0, mid + outage_h * 1800.0)], wd)
     b = _run_naive(names, hours, days, seed)
+    from flocktwin.study.syncerror import run_sync_error
+
+    sync = run_sync_error(cfg, hours=min(days * 24.0, 72.0), seed=seed)
     return {
         "scenarios": {"edge_first": a, "naive_streaming": b, "connectivity_loss": c},
+        "soft_sync": sync,
         "reference_design_mb_per_day": {"naive": 5400.0, "edge_first": 180.0},
         "goal_mb_per_day": 18.0,
         "meta": {

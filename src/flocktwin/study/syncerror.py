@@ -1,0 +1,51 @@
+"""Soft-sync error: how far the cloud twin, fed only hourly aggregates and snapshots,
+drifts from the authoritative edge twin on key predictions.
+
+Every hour the edge sends a snapshot of its EKF state and the hour's input and weather
+means. The edge twin predicts the next hour from its state with 1-min inputs; the cloud
+twin predicts it from the last snapshot with the hourly means held. The sync error is the
+relative difference of the two 1-h-ahead predictions (air temperature in K above
+outdoors, CO2 and NH3 above outdoor levels, humidity ratio), averaged over the run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flocktwin.config.models import HouseConfig
+from flocktwin.study.shadow import _record_flock
+from flocktwin.twin import layout as T
+from flocktwin.twin.model import h_batch, simulate
+from flocktwin.twin.params import nominal_params
+
+
+def run_sync_error(cfg: HouseConfig, hours: float = 72.0, seed: int = 1) -> dict:
+    p = nominal_params(cfg)
+    rec, p_site, _ = _record_flock(cfg, hours, seed, p, None)
+    for i in (T.P_TG, T.P_PATM, T.P_RHO, T.P_RHOCP):
+        p[i] = p_site[i]
+    assert rec.X_ekf is not None
+    rel = {k: [] for k in ("t_air", "co2", "nh3", "w")}
+    for o in range(60, rec.U.shape[0] - 60, 60):
+        x0 = rec.X_ekf[o - 1].copy()
+        U, W = rec.U[o : o + 60], rec.W[o : o + 60]
+        edge = simulate(x0, np.ascontiguousarray(U), np.ascontiguousarray(W), p, 60.0)[-1]
+        # the cloud knows only the hour's means of inputs and weather
+        Um = np.repeat(U.mean(axis=0, keepdims=True), 60, axis=0)
+        Wm = np.repeat(W.mean(axis=0, keepdims=True), 60, axis=0)
+        cloud = simulate(x0, Um, Wm, p, 60.0)[-1]
+        t_out = float(W[:, T.W_TOUT].mean())
+        ye, yc = h_batch(edge[None], p)[0], h_batch(cloud[None], p)[0]
+        rel["t_air"].append(abs(yc[T.Y_T] - ye[T.Y_T]) / max(abs(ye[T.Y_T] - t_out), 1.0))
+        rel["co2"].append(abs(yc[T.Y_CO2] - ye[T.Y_CO2]) / max(ye[T.Y_CO2] - p[T.P_CO2_OUT], 50.0))
+        rel["nh3"].append(abs(yc[T.Y_NH3] - ye[T.Y_NH3]) / max(ye[T.Y_NH3], 1.0))
+        rel["w"].append(abs(cloud[T.X_W] - edge[T.X_W]) / max(edge[T.X_W], 1e-3))
+    out = {
+        k: {"mean_pct": 100.0 * float(np.mean(v)), "p95_pct": 100.0 * float(np.percentile(v, 95))}
+        for k, v in rel.items()
+    }
+    return {
+        "sync_error": out,
+        "goal_pct": 5.0,
+        "meta": {"hours": hours, "seed": seed, "controller": "rbc", "origins": len(rel["t_air"])},
+    }
