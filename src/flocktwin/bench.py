@@ -3,19 +3,10 @@
 from __future__ import annotations
 
 import os
-import platform
 import time
 
 from flocktwin.config import load_preset
 from flocktwin.testbed.house import make_house
-
-
-def _machine() -> dict[str, object]:
-    return {
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count() or 0,
-    }
 
 
 def bench_plant(days: float = 42.0, chunk_s: float = 3600.0, seed: int = 1) -> dict[str, float]:
@@ -50,7 +41,7 @@ def bench_plant(days: float = 42.0, chunk_s: float = 3600.0, seed: int = 1) -> d
         "setup_and_compile_s": setup,
         "goal_wall_s": 10.0 * days / 42.0,
         "meets_goal": float(wall <= 10.0 * days / 42.0),
-        **{k: float(v) if isinstance(v, int) else 0.0 for k, v in _machine().items() if k == "cpu_count"},
+        "cpu_count": float(os.cpu_count() or 0),
     }
 
 

@@ -365,6 +365,23 @@ def bench_plant(
     console.print(_kpi_table("plant benchmark (one core)", res))
 
 
+@app.command()
+def consistency(
+    days: Annotated[float, typer.Option(help="Simulated days under the RBC.")] = 4.0,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 3,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """EKF consistency on the testbed: NIS per group and NEES against the truth."""
+    from flocktwin.study.consistency import run_consistency
+
+    res = run_consistency(load_preset("default"), days=days, seed=seed)
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    lo, hi = res["band_95"]
+    console.print(f"NIS {res['nis']}; NEES {res['nees']}; 95 % band {lo:.2f}-{hi:.2f} (N={res['n_nees']})")
+
+
 @bench_app.command("ekf")
 def bench_ekf(
     hours: Annotated[float, typer.Option(help="Hours of 1-Hz data to filter.")] = 24.0,

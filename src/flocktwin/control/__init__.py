@@ -1,5 +1,5 @@
 """Layer 4, supervisory control: controller contract, baselines and (later) the MPC."""
 
-from flocktwin.control.base import Controller, ControllerContext, ControllerError, load_controller
+from flocktwin.control.base import Controller, ControllerContext, ControllerError, controller_context, load_controller
 
-__all__ = ["Controller", "ControllerContext", "ControllerError", "load_controller"]
+__all__ = ["Controller", "ControllerContext", "ControllerError", "controller_context", "load_controller"]

@@ -38,6 +38,19 @@ class ControllerContext:
     welfare: WelfareConfig
 
 
+def controller_context(house: object) -> ControllerContext:
+    """The context of a plant that exposes ``spec`` and its design ``cfg`` (a testbed house,
+    or later the gateway's view of a real barn): never its state."""
+    c = house.cfg  # type: ignore[attr-defined]
+    return ControllerContext(
+        spec=house.spec,
+        geometry=c.geometry,
+        equipment=c.equipment,  # type: ignore[attr-defined]
+        flock=c.flock,
+        welfare=c.welfare,
+    )
+
+
 class Controller(ABC):
     """Base class for controllers; see the module docstring for the contract."""
 

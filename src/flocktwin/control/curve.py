@@ -21,21 +21,8 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-import numpy as np
-
+from flocktwin import standards
 from flocktwin.control.base import Controller, ControllerContext
-
-# Ross 308 target temperature (handbook, whole-house brooding) by day
-_SP_DAYS = np.array([0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 70], dtype=float)
-_SP_C = np.array([30, 28, 27, 26, 25, 24, 23, 22, 21, 20, 20], dtype=float)
-# Ross 308 as-hatched body weight [kg] by week
-_BW_DAYS = np.arange(0, 57, 7, dtype=float)
-_BW_KG = np.array([0.044, 0.213, 0.533, 1.012, 1.616, 2.296, 2.998, 3.681, 4.318])
-# Aviagen (2018) minimum ventilation, m³/h per bird, by body weight [kg]
-_MV_KG = np.array([0.05, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0])
-_MV_RATE = np.array([0.080, 0.514, 0.864, 1.171, 1.453, 1.72, 1.969, 2.444])
-_CHILL_DAYS = np.array([0, 7, 14, 21, 28, 35, 42, 49, 70], dtype=float)
-_CHILL = np.array([8.0, 7.0, 6.0, 4.5, 3.5, 3.3, 3.0, 2.5, 2.5])
 
 
 class CurveController(Controller):
@@ -69,18 +56,18 @@ class CurveController(Controller):
         return sum(vals) / len(vals) if vals else math.nan
 
     def _chill(self, age: float, v: float) -> float:
-        return 2.0 * float(np.interp(age, _CHILL_DAYS, _CHILL)) / 3.0 * max(v - 0.2, 0.0)
+        return 2.0 * standards.chill_factor(age) / 3.0 * max(v - 0.2, 0.0)
 
     def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
         age = t_s / 86400.0
-        sp = float(np.interp(age, _SP_DAYS, _SP_C))
+        sp = standards.target_temperature(age)
         temp = self._mean(y, self.temps)
         rh = self._mean(y, self.rhs)
         if math.isnan(temp):  # no temperature at all: minimum ventilation, no heat
             temp = sp
         # minimum ventilation timer sized by expected bird weight
-        bw = float(np.interp(age, _BW_DAYS, _BW_KG))
-        q_min = float(np.interp(bw, _MV_KG, _MV_RATE)) * self.birds / 3600.0
+        bw = standards.expected_weight(age)
+        q_min = standards.minimum_ventilation(bw) * self.birds / 3600.0
         duty = q_min / self.q_sw
         n_cont = math.floor(duty)
         on = (t_s % self.timer_cycle_s) < (duty - n_cont) * self.timer_cycle_s

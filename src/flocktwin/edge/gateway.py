@@ -19,11 +19,11 @@ import numpy as np
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.control import load_controller
+from flocktwin.control.base import controller_context
 from flocktwin.edge.mqtt import EdgeMqtt
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.protocol import encode
 from flocktwin.edge.records import hour_records
-from flocktwin.study.closed_loop import controller_context
 from flocktwin.testbed.house import make_house
 
 log = logging.getLogger(__name__)

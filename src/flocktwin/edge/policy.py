@@ -12,15 +12,11 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-import numpy as np
-
+from flocktwin import standards
 from flocktwin.config.models import WelfareConfig
 from flocktwin.edge.protocol import Event, SetpointPlan
 from flocktwin.testbed.interface import InterfaceSpec
 
-# Ross 308 whole-house brooding target by age (handbook), for the welfare check
-_DAYS = np.array([0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 70], dtype=float)
-_TARGET = np.array([30, 28, 27, 26, 25, 24, 23, 22, 21, 20, 20], dtype=float)
 TEMPERATURE_KEY = "t_air_setpoint_c"
 
 
@@ -34,7 +30,7 @@ def welfare_band(welfare: WelfareConfig, age_d: float) -> tuple[float, float]:
     """The admissible air-temperature band for the flock age. [°C]"""
     if welfare.tnz_mode == "fixed":
         return welfare.fixed_band_c
-    t = float(np.interp(age_d, _DAYS, _TARGET))
+    t = standards.target_temperature(age_d)
     return t - welfare.tnz_below_k, t + welfare.tnz_above_k
 
 

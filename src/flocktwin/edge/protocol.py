@@ -21,7 +21,7 @@ import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any, Literal
+from typing import Any
 
 import cbor2
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -302,6 +302,3 @@ class Sender:
     @property
     def n_pending(self) -> int:
         return sum(len(p) for p in self.pending.values())
-
-
-Priority = Literal[0, 1, 2, 3, 4, 5, 6, 7, 8, 9]

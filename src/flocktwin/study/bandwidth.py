@@ -27,13 +27,13 @@ import numpy as np
 from flocktwin.cloud.store import CloudStore
 from flocktwin.config.models import HouseConfig
 from flocktwin.control import load_controller
+from flocktwin.control.base import controller_context
 from flocktwin.edge.compression import reconstruct
 from flocktwin.edge.link import OVERHEAD_BYTES, SimLink
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.protocol import Kind, decode, encode
 from flocktwin.edge.records import hour_records
 from flocktwin.edge.sparkplug import SparkplugNode
-from flocktwin.study.closed_loop import controller_context
 from flocktwin.testbed.house import make_house
 
 log = logging.getLogger(__name__)

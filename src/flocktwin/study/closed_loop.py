@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from flocktwin.config.models import HouseConfig
-from flocktwin.control.base import Controller, ControllerContext, ControllerError
+from flocktwin.control.base import Controller, ControllerError, controller_context
 from flocktwin.testbed.house import House, make_house
 
 log = logging.getLogger(__name__)
@@ -37,13 +37,6 @@ class RunResult:
         start = pd.Timestamp(self.house.cfg.scenario.start)
         df.insert(0, "time", start + pd.to_timedelta(df.index.to_numpy(), unit="s"))
         return df.reset_index()
-
-
-def controller_context(house: House) -> ControllerContext:
-    c = house.cfg
-    return ControllerContext(
-        spec=house.spec, geometry=c.geometry, equipment=c.equipment, flock=c.flock, welfare=c.welfare
-    )
 
 
 def run_closed_loop(

@@ -28,14 +28,14 @@ import numpy as np
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.control import load_controller
-from flocktwin.study.closed_loop import controller_context
+from flocktwin.control.base import controller_context
 from flocktwin.testbed.house import make_house
 from flocktwin.testbed.weather import GHI
 from flocktwin.twin import layout as T
 from flocktwin.twin.calibration import Segment, fit, nominal_nh3_g_s, segment_start
 from flocktwin.twin.ekf import EKF
 from flocktwin.twin.model import h_batch, simulate
-from flocktwin.twin.observe import Observer, humidity_ratio_g_kg, start_ekf
+from flocktwin.twin.observe import Observer, start_ekf
 from flocktwin.twin.params import nominal_params, param_dict
 
 log = logging.getLogger(__name__)
@@ -59,7 +59,7 @@ class FlockRecord:
     X_ekf: np.ndarray | None
 
 
-def _record_flock(
+def record_flock(
     cfg: HouseConfig, hours: float, seed: int, p_ekf: np.ndarray | None, progress: Callable[[float], None] | None
 ) -> tuple[FlockRecord, np.ndarray, Observer]:
     house = make_house(cfg, seed)
@@ -154,7 +154,7 @@ def run_shadow(
         return (lambda f: progress(stage, f)) if progress is not None else None
 
     cfg_a = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"seed": seed})})
-    rec_a, p_nom, _ = _record_flock(cfg_a, calib_hours, seed, None, prog("flock A (calibration data)"))
+    rec_a, p_nom, _ = record_flock(cfg_a, calib_hours, seed, None, prog("flock A (calibration data)"))
     segs = _segments(rec_a)
     cal = fit(
         segs,
@@ -168,7 +168,7 @@ def run_shadow(
     start_b = cfg.scenario.start + dt.timedelta(days=cfg.flock.cycle_days + turnaround_days)
     cfg_b = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"start": start_b, "seed": seed + 1})})
     p_cal_ekf = p_cal.copy()
-    rec_b, p_nom_b, _ = _record_flock(cfg_b, test_hours, seed + 1, p_cal_ekf, prog("flock B (unseen, EKF)"))
+    rec_b, p_nom_b, _ = record_flock(cfg_b, test_hours, seed + 1, p_cal_ekf, prog("flock B (unseen, EKF)"))
     # the two flocks share the house; the site constants (ground, pressure) come from B's weather
     for i in (T.P_TG, T.P_PATM, T.P_RHO, T.P_RHOCP):
         p_nom[i] = p_nom_b[i]
@@ -267,6 +267,3 @@ def accuracy_rows(report: dict) -> list[tuple[str, str, str, float, float, float
                     )
                 )
     return rows
-
-
-__all__ = ["accuracy_rows", "humidity_ratio_g_kg", "run_shadow"]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from flocktwin.config.models import HouseConfig
-from flocktwin.study.shadow import _record_flock
+from flocktwin.study.shadow import record_flock
 from flocktwin.twin import layout as T
 from flocktwin.twin.model import h_batch, simulate
 from flocktwin.twin.params import nominal_params
@@ -21,7 +21,7 @@ from flocktwin.twin.params import nominal_params
 
 def run_sync_error(cfg: HouseConfig, hours: float = 72.0, seed: int = 1) -> dict:
     p = nominal_params(cfg)
-    rec, p_site, _ = _record_flock(cfg, hours, seed, p, None)
+    rec, p_site, _ = record_flock(cfg, hours, seed, p, None)
     for i in (T.P_TG, T.P_PATM, T.P_RHO, T.P_RHOCP):
         p[i] = p_site[i]
     assert rec.X_ekf is not None

@@ -66,12 +66,13 @@ def interface_spec(cfg: HouseConfig) -> InterfaceSpec:
         Signal("pad", "%", 0.0, 100.0, "Evaporative pad pump sections running"),
     )
     meas: list[Signal] = []
-    for name, _kind, x, unit, noise in sensor_channels(cfg):
+    in_house = (L.S_TEMP, L.S_RH, L.S_CO2, L.S_NH3)
+    for name, kind, x, unit, noise in sensor_channels(cfg):
         assert noise is not None
         desc = (
             f"sensor at {x:.0f} m from the pad end"
-            if name[:4] in ("temp", "rh_1", "rh_2", "rh_3", "rh_4", "rh_5", "rh_6", "co2_", "nh3_")
-            else "house sensor"
+            if kind in in_house
+            else {L.S_TOUT: "outdoor temperature", L.S_RHOUT: "outdoor humidity", L.S_DP: "house static pressure"}[kind]
         )
         meas.append(Signal(name, unit, noise.range_min, noise.range_max, desc))
     for s in inputs:
@@ -90,6 +91,7 @@ class House:
         self.weather = weather
         self._rng = rng
         self.spec = interface_spec(cfg)
+        self._names = tuple(s.name for s in self.spec.measurements)
         self.P: KernelParams = build_params(cfg, weather.pressure_pa, weather.annual_mean_c, rng)
         P = self.P
         nz = P.nz
@@ -245,11 +247,10 @@ class House:
             out[:, nch + i] = sig.min + raw[:, nch + 1 + i] * self._span[i]
         out[:, nch + L.NA] = raw[:, nch + 1 + L.NA]
         out[:, nch + L.NA + 1] = raw[:, nch] / 86400.0
-        names = tuple(s.name for s in self.spec.measurements)
-        return Measurements(names=names, t=raw[:, nch].copy(), values=out)
+        return Measurements(names=self._names, t=raw[:, nch].copy(), values=out)
 
     def _init_sensor_state(self) -> None:
-        for c, (_name, kind, x, _u, _n) in enumerate(sensor_channels(self.cfg)):
+        for c, (_name, kind, _x, _u, _n) in enumerate(sensor_channels(self.cfg)):
             z = int(self.P.sensor_zone[c])
             self._sens_y[c] = {
                 L.S_TEMP: self.Z[L.TA, z],
@@ -260,7 +261,6 @@ class House:
                 L.S_RHOUT: self.weather.hourly[0, 1],
                 L.S_DP: 0.0,
             }[kind]
-            del x
 
     def oracle(self) -> Oracle:
         """Read access to the true state, for scoring code only."""
@@ -300,7 +300,7 @@ class Oracle:
 
     def storage(self) -> dict[str, float]:
         """Conserved quantities held in the house now (energy relative to 0 °C)."""
-        h, P, Z = self._h, self._h.P, self._h.Z
+        P, Z = self._h.P, self._h.Z
         energy = float(
             np.sum(
                 P.c_air * Z[L.TA]
@@ -314,7 +314,6 @@ class Oracle:
         co2 = float(np.sum(P.zone_volume * Z[L.CO2] * 1e-6))
         nh3 = float(np.sum(P.zone_volume * Z[L.NH3] * 1e-6))
         litter_n = float(np.sum(Z[L.UN] + Z[L.TN]))
-        del h
         return {"energy_j": energy, "water_kg": water, "co2_m3": co2, "nh3_m3": nh3, "litter_n_kg": litter_n}
 
     def balances(self) -> dict[str, float]:

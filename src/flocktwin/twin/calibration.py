@@ -22,6 +22,8 @@ from scipy.optimize import least_squares
 
 from flocktwin.twin import layout as T
 from flocktwin.twin.model import h_batch, simulate
+from flocktwin.twin.observe import humidity_ratio_g_kg
+from flocktwin.twin.params import ross_weight_table
 
 # parameters the batch fit may adjust, by index in the twin parameter vector
 FIT_PARAMS = {
@@ -105,9 +107,6 @@ class CalibrationResult:
 
 def segment_start(seg: Segment, p: np.ndarray, tw_fraction: float, met: float, nh3_g_s: float) -> np.ndarray:
     """Initial twin state from the segment's first measured means."""
-    from flocktwin.twin.observe import humidity_ratio_g_kg
-    from flocktwin.twin.params import ross_weight_table
-
     y0 = seg.Y[0]
     w0 = seg.W[0]
     x = np.zeros(T.NX)

@@ -7,12 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from flocktwin import standards
 from flocktwin.config.models import HouseConfig
 from flocktwin.twin import layout as T
-
-# Ross 308 as-hatched objectives (Aviagen 2022), kg at days 0, 7, ..., 56 (published table)
-_ROSS_DAYS = np.arange(0, 57, 7, dtype=float)
-_ROSS_KG = np.array([0.044, 0.213, 0.533, 1.012, 1.616, 2.296, 2.998, 3.681, 4.318])
 
 # Design rules the twin uses (documented in docs/twin.md)
 AIR_MASS_FACTOR = 2.0  # effective air capacitance = 2 x air (fittings, feeders, drinkers)
@@ -26,9 +23,10 @@ PROPANE_LHV = 46.35e6  # J/kg
 def ross_weight_table() -> np.ndarray:
     """Daily expected body weight [kg], days 0..70 (log-linear between weekly objectives)."""
     days = np.arange(T.N_TABLE, dtype=float)
-    w = np.exp(np.interp(days, _ROSS_DAYS, np.log(_ROSS_KG)))
+    w = np.exp(np.interp(days, standards.WEIGHT_DAYS, np.log(standards.WEIGHT_KG)))
     late = days > 56
-    w[late] = _ROSS_KG[-1] + (_ROSS_KG[-1] - _ROSS_KG[-2]) / 7.0 * (days[late] - 56)
+    kg = standards.WEIGHT_KG
+    w[late] = kg[-1] + (kg[-1] - kg[-2]) / 7.0 * (days[late] - 56)
     return w
 
 
