@@ -203,21 +203,32 @@ def commission(
 
 @app.command()
 def study(
-    phase: Annotated[int, typer.Option(help="Study phase: 1 shadow-mode accuracy, 2 bandwidth.")] = 2,
+    phase: Annotated[
+        int, typer.Option(help="Study phase: 1 shadow-mode accuracy, 2 bandwidth, 3 closed loop (default).")
+    ] = 3,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/study"),
     preset: Annotated[str, typer.Option(help="Preset.")] = "default",
-    days: Annotated[float, typer.Option(help="Phase 2: simulated days.")] = 7.0,
+    days: Annotated[float | None, typer.Option(help="Simulated days (phase 2: 7, phase 3: 42).")] = None,
     outage_h: Annotated[float, typer.Option(help="Phase 2: outage length in the connectivity-loss scenario.")] = 24.0,
-    seed: Annotated[int, typer.Option(help="Seed.")] = 1,
-    quick: Annotated[bool, typer.Option(help="Short version (phase 2: 1 day, 6 h outage).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed (phases 1 and 2; phase 3 uses --seeds).")] = 1,
+    seeds: Annotated[int, typer.Option(help="Phase 3: number of seeds (1..n).")] = 3,
+    workers: Annotated[int, typer.Option(help="Phase 3: parallel worker processes (one cycle each).")] = 2,
+    quick: Annotated[
+        bool, typer.Option(help="Short version (phase 2: 1 day, 6 h outage; phase 3: 2 days, 1 seed).")
+    ] = False,
 ) -> None:
-    """The reference design's study. Phase 3 (the closed-loop MPC comparison) is not implemented yet."""
+    """The reference design's study: by default phase 3, the 42-day closed loop of the RBC,
+    the curve controller and the MPC in winter and summer, side by side with Table II."""
     if phase == 1:
         shadow(out=out, preset=preset, config=None, calib_hours=1000.0, test_hours=500.0, seed=seed, quick=quick)
         return
+    if phase == 3:
+        _study_phase3(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else seeds, workers)
+        return
     if phase != 2:
-        console.print("[red]error:[/red] --phase must be 1 or 2 (phase 3 needs the MPC, not implemented yet)")
+        console.print("[red]error:[/red] --phase must be 1, 2 or 3")
         raise typer.Exit(2)
+    days = days or 7.0
     from flocktwin.study.bandwidth import run_bandwidth
 
     cfg = _config(preset, None, {})
@@ -247,6 +258,43 @@ def study(
     )
     console.print("reference design: 5,400 -> 180 MB/day; our goal <= 18 MB/day for telemetry and events")
     console.print(f"wrote {out / 'bandwidth.json'}")
+
+
+def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: int) -> None:
+    from flocktwin.study.phase3 import column_names, run_phase3, table_rows, write_report
+
+    cfg = _config(preset, None, {})
+    if n_seeds < 1 or workers < 1:
+        console.print("[red]error:[/red] --seeds and --workers must be at least 1")
+        raise typer.Exit(2)
+    seeds = tuple(range(1, n_seeds + 1))
+    console.print(
+        f"[bold]phase 3[/bold]: rbc, curve, mpc x winter, summer x seeds {list(seeds)}, {days:g} d each"
+        f" ({workers} workers)"
+    )
+    with _progress() as prog:
+        task = prog.add_task("phase 3: closed loop", total=1.0)
+        st = run_phase3(
+            cfg, seeds=seeds, days=days, out=out, workers=workers, progress=lambda f: prog.update(task, completed=f)
+        )
+    paths = write_report(st, out)
+    t = Table(title=f"Phase 3: {days:g}-day closed loop, mean ± SD over {n_seeds} seed(s) (truth-side KPIs)")
+    t.add_column("KPI")
+    for c in column_names(st):
+        t.add_column(c, justify="right")
+    for label, cells in table_rows(st):
+        t.add_row(label, *cells)
+    console.print(t)
+    for season, e in st.get("mpc", {}).items():  # type: ignore[union-attr]
+        m = e.get("mpc", {})
+        if m:
+            console.print(
+                f"mpc {season}: solves {m['solves']:.0f}, softened {m['softened_solves']:.0f}, slack used"
+                f" {m['slack_used_solves']:.0f}, solve median {m['solve_ms_median']:.2f} ms,"
+                f" p99 {m['solve_ms_p99']:.2f} ms"
+            )
+    console.print("reference design Table II: TNZ 82 -> 96 %, NH3 > 20 ppm 48 -> 5 h, energy 4,200 -> 3,570 kWh")
+    console.print(f"wrote {paths['study']}, {paths['report']}, {paths['plot']}")
 
 
 def _hostport(broker: str) -> tuple[str, int]:

@@ -12,6 +12,7 @@ import pandas as pd
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.control.base import Controller, ControllerError, controller_context
+from flocktwin.study.weather_service import TestbedWeatherService
 from flocktwin.testbed.house import House, make_house
 
 log = logging.getLogger(__name__)
@@ -44,13 +45,33 @@ def run_closed_loop(
     controller: Controller,
     seed: int | None = None,
     progress: Callable[[float], None] | None = None,
+    weather_service: bool = True,
+    planner: bool = False,
 ) -> RunResult:
-    """Simulate ``cfg.scenario.days`` under ``controller``; ``progress`` gets the fraction done."""
+    """Simulate ``cfg.scenario.days`` under ``controller``; ``progress`` gets the fraction done.
+
+    weather_service: connect a weather service (irradiance nowcast, forecasts with error,
+    seeded from ``seed``) to the controller context.
+    planner: run the cloud day-ahead planner at every local midnight on the controller's
+    twin snapshot and hand it the plan (controllers with ``receive_plan``).
+    """
     import time
 
     t_wall = time.perf_counter()
     house = make_house(cfg, seed)
-    controller.reset(controller_context(house))
+    s = cfg.scenario.seed if seed is None else seed
+    ws = TestbedWeatherService(house.weather, np.random.default_rng([s, 7])) if weather_service else None
+    ctx = controller_context(house, ws)
+    controller.reset(ctx)
+    observe = getattr(controller, "observe", None)
+    cloud = None
+    if planner:
+        from flocktwin.control.planner import DayAheadPlanner
+
+        if not hasattr(controller, "receive_plan"):
+            raise ControllerError("planner=True needs a controller with receive_plan()")
+        cloud = DayAheadPlanner(ctx, getattr(controller, "config", None))
+    next_plan = 0.0
     interval = float(getattr(controller, "control_interval_s", cfg.scenario.control_interval_s))
     step = cfg.scenario.step_s
     interval = max(step, round(interval / step) * step)
@@ -63,12 +84,18 @@ def run_closed_loop(
     in_rows: list[list[float]] = []
     in_t: list[float] = []
     y = house.advance({}, step)
+    if observe is not None:
+        observe(y)
     sens_rows.append(y.values[-1:])
     sens_t.append(y.t[-1:])
     last_u = dict.fromkeys(in_names, 0.0)
     next_log = log_dt
     next_prog = 0.0
     while house.t < total - 1e-6:
+        if cloud is not None and house.t >= next_plan:
+            plan = cloud.plan(house.t, controller.twin_snapshot(), getattr(controller, "u_prev", None))  # type: ignore[attr-defined]
+            controller.receive_plan(plan)  # type: ignore[attr-defined]
+            next_plan += 86400.0
         u = controller.step(house.t, y.latest())
         if not isinstance(u, dict):
             raise ControllerError(f"controller returned {type(u).__name__}, expected dict")
@@ -76,6 +103,8 @@ def run_closed_loop(
         dt = min(interval, total - house.t)
         dt = max(step, round(dt / step) * step)
         y = house.advance(u, dt)
+        if observe is not None:
+            observe(y)
         # keep sensor samples that fall on the log grid
         k = np.nonzero(np.abs(np.mod(y.t + 1e-6, log_dt)) < 1e-3)[0]
         if k.size:

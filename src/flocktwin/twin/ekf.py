@@ -97,27 +97,52 @@ FLATLINE_SAMPLES = 120  # identical repeats before a channel counts as stuck
 
 @njit(cache=True)
 def _loo_residual(c, g, groups, flags, yrow, pos):
-    """Residual of channel c against a straight line through the group's other healthy
-    channels along the house axis (spatial consistency); NaN if fewer than 3 others."""
+    """Residual of channel c against a smooth profile through the group's other healthy
+    channels along the house axis (spatial consistency): a parabola through five or more
+    others (tunnel and inlet jets make the profile curved, not straight), else a line
+    through three or four; NaN if fewer than 3 others."""
+    xs = np.empty(yrow.shape[0])
+    ys = np.empty(yrow.shape[0])
     n = 0
-    sx = 0.0
-    sy = 0.0
-    sxx = 0.0
-    sxy = 0.0
     for j in range(yrow.shape[0]):
         if j == c or groups[j] != g or flags[j] or np.isnan(yrow[j]):
             continue
+        xs[n] = pos[j]
+        ys[n] = yrow[j]
         n += 1
-        sx += pos[j]
-        sy += yrow[j]
-        sxx += pos[j] * pos[j]
-        sxy += pos[j] * yrow[j]
     if n < 3:
         return np.nan
-    den = n * sxx - sx * sx
-    b = (n * sxy - sx * sy) / den if den > 1e-12 else 0.0
-    a = (sy - b * sx) / n
-    return yrow[c] - (a + b * pos[c])
+    deg = 2 if n >= 5 else 1
+    # least squares by normal equations on centred, scaled positions
+    x0 = 0.0
+    for i in range(n):
+        x0 += xs[i]
+    x0 /= n
+    sc = 1e-9
+    for i in range(n):
+        sc = max(sc, abs(xs[i] - x0))
+    m = deg + 1
+    G = np.zeros((m, m))
+    b = np.zeros(m)
+    for i in range(n):
+        t = (xs[i] - x0) / sc
+        pw = np.ones(m)
+        for d in range(1, m):
+            pw[d] = pw[d - 1] * t
+        for a in range(m):
+            b[a] += pw[a] * ys[i]
+            for e in range(m):
+                G[a, e] += pw[a] * pw[e]
+    for a in range(m):
+        G[a, a] += 1e-9
+    coef = np.linalg.solve(G, b)
+    t = (pos[c] - x0) / sc
+    pred = 0.0
+    pw_c = 1.0
+    for d in range(m):
+        pred += coef[d] * pw_c
+        pw_c *= t
+    return yrow[c] - pred
 
 
 @njit(cache=True)

@@ -1,0 +1,113 @@
+"""Validated configuration of the supervisory layer: edge MPC, day-ahead planner, tariff.
+
+Kept apart from :class:`~flocktwin.config.models.HouseConfig` because it is the edge's
+and the cloud's configuration, not the house's: the testbed never reads it. Unknown
+keys are rejected, as everywhere.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError, model_validator
+
+from flocktwin.config.loader import ConfigError, _deep_merge, _format, _read_toml
+from flocktwin.config.models import _Strict
+
+
+class TariffConfig(_Strict):
+    """Energy prices. Electricity may have a time-of-use peak window (local hours)."""
+
+    electricity_per_kwh: float = Field(0.12, ge=0, le=10, description="Off-peak electricity price. [$/kWh]")
+    electricity_peak_per_kwh: float = Field(0.22, ge=0, le=10, description="Peak electricity price. [$/kWh]")
+    peak_hours: tuple[int, int] = Field((14, 20), description="Peak window [start, end) in local hours. [h]")
+    fuel_per_kwh_heat: float = Field(
+        0.075, ge=0, le=10, description="Propane price per kWh of heat delivered (about $1.9 per gallon). [$/kWh]"
+    )
+
+    @model_validator(mode="after")
+    def _window(self) -> TariffConfig:
+        a, b = self.peak_hours
+        if not (0 <= a <= 24 and 0 <= b <= 24):
+            raise ValueError("peak_hours must lie within 0..24")
+        return self
+
+    def electricity_price(self, hour_of_day: float) -> float:
+        """Price of electricity at a local hour. [$/kWh]"""
+        a, b = self.peak_hours
+        h = hour_of_day % 24.0
+        peak = a <= h < b if a <= b else (h >= a or h < b)
+        return self.electricity_peak_per_kwh if peak else self.electricity_per_kwh
+
+
+class MpcConfig(_Strict):
+    """Edge MPC: horizon, weights, welfare back-offs and actuator rate limits."""
+
+    dt_s: float = Field(300.0, ge=60, le=1800, description="Control step and call interval. [s]")
+    horizon: int = Field(12, ge=2, le=48, description="Prediction horizon N in steps. [-]")
+    q_temp: float = Field(0.5, ge=0, le=1e3, description="Weight on felt-temperature deviation. [$/K² per step]")
+    r_input: float = Field(1e-3, ge=0, le=1e3, description="Weight on input magnitude (fractions). [$ per step]")
+    r_rate: float = Field(0.05, ge=0, le=1e3, description="Weight on input changes (fractions). [$ per step]")
+    slack_linear: float = Field(200.0, gt=0, description="Penalty per unit of welfare slack. [$/unit]")
+    slack_quadratic: float = Field(50.0, gt=0, description="Quadratic penalty on welfare slack. [$/unit²]")
+    backoff_temp_k: float = Field(0.7, ge=0, le=3, description="Band tightening for zone spread. [K]")
+    backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
+    backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
+    backoff_rh_pct: float = Field(5.0, ge=0, le=30, description="RH limit tightening. [%]")
+    max_rate_per_step: tuple[float, float, float, float] = Field(
+        (0.5, 0.5, 0.6, 1.0),
+        description="Largest change per step of side-wall fans, tunnel fans, heater, pad (fractions). [-]",
+    )
+    heat_vent_sum_max: float = Field(
+        1.25,
+        ge=1.0,
+        le=2.0,
+        description="Logic constraint: heater share + ventilation share of maximum <= this, so heating and"
+        " maximum ventilation are never both at full power. [-]",
+    )
+    min_vent_fraction: float = Field(
+        0.3, ge=0, le=1.5, description="Floor on ventilation as a share of Aviagen's minimum rate. [-]"
+    )
+    tunnel_outdoor_margin_k: float = Field(
+        6.0,
+        ge=0,
+        le=30,
+        description="Tunnel fans and pads are allowed only when outdoor air is at most this far below the target,"
+        " or the house is above its band: cold tunnel air chills the pad end. [K]",
+    )
+    substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
+    max_iter: int = Field(4000, ge=10, le=100000, description="OSQP iteration cap. [-]")
+
+
+class PlannerConfig(_Strict):
+    """Cloud day-ahead planner."""
+
+    dt_s: float = Field(3600.0, ge=600, le=7200, description="Planning step. [s]")
+    horizon_h: float = Field(24.0, ge=6, le=72, description="Planning horizon. [h]")
+    forecast_error_c: float = Field(1.5, ge=0, le=10, description="Day-ahead forecast error (1 σ) of T_out. [K]")
+
+
+class ControlConfig(_Strict):
+    mpc: MpcConfig = MpcConfig()
+    planner: PlannerConfig = PlannerConfig()
+    tariff: TariffConfig = TariffConfig()
+
+
+def load_control_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ControlConfig:
+    """Defaults, or a TOML file with ``[mpc]``, ``[planner]``, ``[tariff]`` tables."""
+
+    data: dict[str, Any] = {}
+    source = "control defaults"
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"control configuration file not found: {p}")
+        data = _read_toml(p.read_text("utf-8"), str(p))
+        source = str(p)
+    if overrides:
+        data = _deep_merge(data, overrides)
+    try:
+        return ControlConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format(exc, source)) from exc

@@ -1,0 +1,438 @@
+"""Welfare-constrained linear time-varying MPC as one sparse QP, solved by OSQP.
+
+Decision vector ``z = [u_0..u_{N-1}, x_1..x_N, s_1..s_N]`` with 4 inputs (fractions of
+side-wall fans, tunnel fans, heater capacity, pads), 5 physical states and 5 welfare
+slacks per stage. The cost (reference design Eq. 4 plus energy and rate terms) is
+
+    Σ_k  q (T_felt,k+1 - r_k+1)² + r_u ‖u_k‖² + r_Δ ‖u_k - u_k-1‖² + c_kᵀ u_k
+         + Σ (ρ₁ s + ρ₂ s²)
+
+with c_k the energy price of each actuator at stage k, and T_felt = T_air - wind chill
+(SKOV-style, linear in tunnel air speed above 0.05 m/s of fan-driven speed). Constraints:
+
+- the stage models from :mod:`flocktwin.control.ltv`;
+- actuator bounds and rate limits (always hard);
+- heating and ventilation never both at full power: u_ht + vent share ≤ 1 (always hard);
+- a ventilation floor (a share of Aviagen's minimum rate; always hard);
+- welfare bounds on felt temperature (both pieces of the convex chill term below, the
+  linearisation above), NH3, CO2 and RH (linearised along the path).
+
+The welfare rows are solved **hard** first (slacks fixed at 0). If that QP is
+infeasible, the same QP is solved again with the slacks freed and penalised far above
+any energy term, and the slack used is recorded. Matrix values are updated in place
+(fixed sparsity) and every solve is warm-started.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numba import njit
+
+from flocktwin import _jit  # noqa: F401
+from flocktwin.control.ltv import NUQ, NXR, Q_SW, Q_TU, R_CO2, R_NH3, R_TA
+
+log = logging.getLogger(__name__)
+
+NS = 5  # slacks per stage: T low, T high, NH3, CO2, RH
+S_TLO, S_THI, S_NH3, S_CO2, S_RH = range(NS)
+SLACK_UNITS = ("K", "K", "ppm", "ppm", "%")
+SLACK_NAMES = ("t_low", "t_high", "nh3", "co2", "rh")
+_SLACK_SCALE = np.array([1.0, 1.0, 1.0, 100.0, 5.0])  # one slack unit in its physical unit
+NWR = 6  # welfare rows per stage
+ROWS_PER_STAGE = NXR + 2 * NUQ + NWR + NS + 2
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    q_temp: float
+    r_input: float
+    r_rate: float
+    slack_linear: float
+    slack_quadratic: float
+
+
+@dataclass
+class StageData:
+    """Everything that changes from one solve to the next (arrays over the N stages)."""
+
+    Ad: np.ndarray  # (N, 5, 5)
+    Bd: np.ndarray  # (N, 5, 4)
+    cd: np.ndarray  # (N, 5)
+    Hrh: np.ndarray  # (N, 5)
+    rh0: np.ndarray  # (N,)
+    chill_gain: np.ndarray  # (N,) K of chill per unit tunnel fraction [K]
+    chill_active: np.ndarray  # (N,) 1 where the nominal path has chill, else 0
+    chill_offset: np.ndarray  # (N,) slope x 0.05 m/s [K]
+    ref: np.ndarray  # (N,) felt-temperature reference at x_k+1 [°C]
+    t_lo: np.ndarray  # (N,) [°C]
+    t_hi: np.ndarray  # (N,) [°C]
+    nh3_max: np.ndarray  # (N,) [ppm]
+    co2_max: np.ndarray  # (N,) [ppm]
+    rh_max: np.ndarray  # (N,) [%]
+    u_lo: np.ndarray  # (N, 4)
+    u_hi: np.ndarray  # (N, 4)
+    rate: np.ndarray  # (4,) largest change per step
+    energy_cost: np.ndarray  # (N, 4) $ per unit input per step
+    flow_coef: np.ndarray  # (2,) ventilation flow per unit side-wall, tunnel fraction [m³/s]
+    flow_min: np.ndarray  # (N,) ventilation floor [m³/s]
+    vent_share: np.ndarray  # (2,) share of maximum ventilation per unit side-wall, tunnel [-]
+    heat_vent_max: float = 1.25  # heater share + ventilation share <= this [-]
+
+
+@dataclass
+class MpcSolution:
+    u: np.ndarray  # (N, 4)
+    x: np.ndarray  # (N, 5) predicted physical states x_1..x_N
+    slack: np.ndarray  # (N, 5) in physical units
+    status: str
+    softened: bool
+    iterations: int
+    solve_ms: float
+    objective: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def slack_max(self) -> dict[str, float]:
+        return {n: float(self.slack[:, i].max()) for i, n in enumerate(SLACK_NAMES)}
+
+
+# ----------------------------------------------------------------------------- QP assembly
+@njit(cache=True)
+def _a_triplets(N, Ad, Bd, Hrh, cg, ca, flow, share, slack_scale, rows, cols, vals):
+    """Constraint matrix triplets in a fixed order (same pattern every call)."""
+    nu_all = NUQ * N
+    nx_all = NXR * N
+    n = 0
+
+    def iu(k, j):
+        return NUQ * k + j
+
+    def ix(k, i):  # state x_{k+1}
+        return nu_all + NXR * k + i
+
+    def isl(k, j):
+        return nu_all + nx_all + NS * k + j
+
+    for k in range(N):
+        # dynamics: -x_{k+1} + Ad x_k + Bd u_k = -cd  (x_0 moves to the bounds)
+        for i in range(NXR):
+            r = NXR * k + i
+            rows[n], cols[n], vals[n] = r, ix(k, i), -1.0
+            n += 1
+            if k > 0:
+                for j in range(NXR):
+                    rows[n], cols[n], vals[n] = r, ix(k - 1, j), Ad[k, i, j]
+                    n += 1
+            for j in range(NUQ):
+                rows[n], cols[n], vals[n] = r, iu(k, j), Bd[k, i, j]
+                n += 1
+    base = NXR * N
+    for k in range(N):  # input bounds
+        for j in range(NUQ):
+            rows[n], cols[n], vals[n] = base + NUQ * k + j, iu(k, j), 1.0
+            n += 1
+    base += NUQ * N
+    for k in range(N):  # rate limits
+        for j in range(NUQ):
+            rows[n], cols[n], vals[n] = base + NUQ * k + j, iu(k, j), 1.0
+            n += 1
+            if k > 0:
+                rows[n], cols[n], vals[n] = base + NUQ * k + j, iu(k - 1, j), -1.0
+                n += 1
+    base += NUQ * N
+    for k in range(N):  # welfare rows on x_{k+1} (and u_k for the chill)
+        r = base + NWR * k
+        # 0: T >= lo - s_lo        1: T - g tu >= lo - c0 - s_lo (exact convex piece)
+        rows[n], cols[n], vals[n] = r, ix(k, R_TA), 1.0
+        n += 1
+        rows[n], cols[n], vals[n] = r, isl(k, S_TLO), slack_scale[S_TLO]
+        n += 1
+        rows[n], cols[n], vals[n] = r + 1, ix(k, R_TA), 1.0
+        n += 1
+        rows[n], cols[n], vals[n] = r + 1, iu(k, Q_TU), -cg[k]
+        n += 1
+        rows[n], cols[n], vals[n] = r + 1, isl(k, S_TLO), slack_scale[S_TLO]
+        n += 1
+        # 2: T - c tu - s_hi <= hi - c0 (linearised at the nominal path)
+        rows[n], cols[n], vals[n] = r + 2, ix(k, R_TA), 1.0
+        n += 1
+        rows[n], cols[n], vals[n] = r + 2, iu(k, Q_TU), -cg[k] * ca[k]
+        n += 1
+        rows[n], cols[n], vals[n] = r + 2, isl(k, S_THI), -slack_scale[S_THI]
+        n += 1
+        rows[n], cols[n], vals[n] = r + 3, ix(k, R_NH3), 1.0
+        n += 1
+        rows[n], cols[n], vals[n] = r + 3, isl(k, S_NH3), -slack_scale[S_NH3]
+        n += 1
+        rows[n], cols[n], vals[n] = r + 4, ix(k, R_CO2), 1.0
+        n += 1
+        rows[n], cols[n], vals[n] = r + 4, isl(k, S_CO2), -slack_scale[S_CO2]
+        n += 1
+        for j in range(NXR):
+            rows[n], cols[n], vals[n] = r + 5, ix(k, j), Hrh[k, j]
+            n += 1
+        rows[n], cols[n], vals[n] = r + 5, isl(k, S_RH), -slack_scale[S_RH]
+        n += 1
+    base += NWR * N
+    for k in range(N):  # slack bounds
+        for j in range(NS):
+            rows[n], cols[n], vals[n] = base + NS * k + j, isl(k, j), 1.0
+            n += 1
+    base += NS * N
+    for k in range(N):  # logic: heater + ventilation share <= 1
+        rows[n], cols[n], vals[n] = base + k, iu(k, Q_SW), share[0]
+        n += 1
+        rows[n], cols[n], vals[n] = base + k, iu(k, Q_TU), share[1]
+        n += 1
+        rows[n], cols[n], vals[n] = base + k, iu(k, 2), 1.0
+        n += 1
+    base += N
+    for k in range(N):  # ventilation floor
+        rows[n], cols[n], vals[n] = base + k, iu(k, Q_SW), flow[0]
+        n += 1
+        rows[n], cols[n], vals[n] = base + k, iu(k, Q_TU), flow[1]
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def _p_triplets(N, q, r_in, r_rate, sq, cg, ca, rows, cols, vals):
+    """Upper-triangular cost Hessian triplets (OSQP's ½ zᵀPz convention)."""
+    nu_all = NUQ * N
+    nx_all = NXR * N
+    n = 0
+    for k in range(N):
+        for j in range(NUQ):
+            d = r_in + r_rate * (2.0 if k < N - 1 else 1.0)
+            if j == Q_TU:
+                c = cg[k] * ca[k]
+                d += q * c * c
+            rows[n], cols[n], vals[n] = NUQ * k + j, NUQ * k + j, 2.0 * d
+            n += 1
+            if k < N - 1:
+                rows[n], cols[n], vals[n] = NUQ * k + j, NUQ * (k + 1) + j, -2.0 * r_rate
+                n += 1
+        # tracking on felt temperature: q (T - c tu + c0 - r)^2
+        xi = nu_all + NXR * k + R_TA
+        rows[n], cols[n], vals[n] = NUQ * k + Q_TU, xi, -2.0 * q * cg[k] * ca[k]
+        n += 1
+        rows[n], cols[n], vals[n] = xi, xi, 2.0 * q
+        n += 1
+        for j in range(NS):
+            si = nu_all + nx_all + NS * k + j
+            rows[n], cols[n], vals[n] = si, si, 2.0 * sq
+            n += 1
+    return n
+
+
+def _csc_perm(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+    """CSC pattern of the triplets and the permutation from triplet order to CSC data order."""
+    m = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=shape).tocsc()
+    if m.nnz != rows.size:
+        raise RuntimeError("duplicate entries in the QP pattern")
+    perm = m.data.astype(np.int64) - 1
+    return m, perm
+
+
+class LtvMpc:
+    """The QP of one MPC step, kept in an OSQP workspace across steps."""
+
+    def __init__(self, N: int, weights: MpcWeights, max_iter: int = 4000, eps: float = 1e-4) -> None:
+        self.N = N
+        self.w = weights
+        self.nz = (NUQ + NXR + NS) * N
+        self.m = ROWS_PER_STAGE * N
+        na = N * (NXR * (1 + NUQ) + NXR * NXR) + N * NUQ * 3 + N * (12 + NXR + 1) + N * NS + 5 * N
+        self._ar = np.zeros(na, dtype=np.int64)
+        self._ac = np.zeros(na, dtype=np.int64)
+        self._av = np.zeros(na)
+        npp = N * (2 * NUQ + 2 + NS)
+        self._pr = np.zeros(npp, dtype=np.int64)
+        self._pc = np.zeros(npp, dtype=np.int64)
+        self._pv = np.zeros(npp)
+        self._solver: osqp.OSQP | None = None
+        self.max_iter = max_iter
+        self.eps = eps
+        self._x_ws: np.ndarray | None = None
+        self._y_ws: np.ndarray | None = None
+        self._soft_first = False  # the last QP needed slack: start from the softened one
+
+    # -- data
+    def matrices(self, d: StageData) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """(P, A) as CSC matrices for these stage data (also used by the CVXPY cross-check)."""
+        self._fill(d)
+        P = sp.coo_matrix((self._pv[: self._np], (self._pr[: self._np], self._pc[: self._np])), (self.nz, self.nz))
+        A = sp.coo_matrix((self._av[: self._na], (self._ar[: self._na], self._ac[: self._na])), (self.m, self.nz))
+        return P.tocsc(), A.tocsc()
+
+    def _fill(self, d: StageData) -> None:
+        w = self.w
+        self._na = _a_triplets(
+            self.N,
+            d.Ad,
+            d.Bd,
+            d.Hrh,
+            d.chill_gain,
+            d.chill_active,
+            d.flow_coef,
+            d.vent_share,
+            _SLACK_SCALE,
+            self._ar,
+            self._ac,
+            self._av,
+        )
+        self._np = _p_triplets(
+            self.N,
+            w.q_temp,
+            w.r_input,
+            w.r_rate,
+            w.slack_quadratic,
+            d.chill_gain,
+            d.chill_active,
+            self._pr,
+            self._pc,
+            self._pv,
+        )
+
+    def vectors(self, d: StageData, x0: np.ndarray, u_prev: np.ndarray, soft: bool) -> tuple[np.ndarray, ...]:
+        """(q, l, u) of the QP."""
+        N, w = self.N, self.w
+        nu_all, nx_all = NUQ * N, NXR * N
+        q = np.zeros(self.nz)
+        qu = d.energy_cost.copy()
+        qu[0] -= 2.0 * w.r_rate * u_prev
+        c = d.chill_gain * d.chill_active
+        c0 = d.chill_offset * d.chill_active
+        lin = 2.0 * w.q_temp * (c0 - d.ref)
+        qu[:, Q_TU] += -c * lin
+        q[:nu_all] = qu.ravel()
+        q[nu_all + R_TA : nu_all + nx_all : NXR] = lin
+        q[nu_all + nx_all :] = w.slack_linear
+        lo = np.empty(self.m)
+        hi = np.empty(self.m)
+        r = 0
+        dyn = -d.cd.copy()
+        dyn[0] -= d.Ad[0] @ x0
+        lo[: NXR * N] = dyn.ravel()
+        hi[: NXR * N] = dyn.ravel()
+        r = NXR * N
+        lo[r : r + nu_all] = d.u_lo.ravel()
+        hi[r : r + nu_all] = d.u_hi.ravel()
+        r += nu_all
+        rl = np.tile(-d.rate, (N, 1))
+        rh = np.tile(d.rate, (N, 1))
+        rl[0] += u_prev
+        rh[0] += u_prev
+        lo[r : r + nu_all] = rl.ravel()
+        hi[r : r + nu_all] = rh.ravel()
+        r += nu_all
+        wl = np.full((N, NWR), -np.inf)
+        wh = np.full((N, NWR), np.inf)
+        wl[:, 0] = d.t_lo
+        wl[:, 1] = d.t_lo - d.chill_offset
+        wh[:, 2] = d.t_hi - c0
+        wh[:, 3] = d.nh3_max
+        wh[:, 4] = d.co2_max
+        wh[:, 5] = d.rh_max - d.rh0
+        lo[r : r + NWR * N] = wl.ravel()
+        hi[r : r + NWR * N] = wh.ravel()
+        r += NWR * N
+        lo[r : r + NS * N] = 0.0
+        hi[r : r + NS * N] = np.inf if soft else 0.0
+        r += NS * N
+        lo[r : r + N] = -np.inf
+        hi[r : r + N] = d.heat_vent_max
+        r += N
+        lo[r : r + N] = d.flow_min
+        hi[r : r + N] = np.inf
+        return q, lo, hi
+
+    # -- solve
+    def solve(self, d: StageData, x0: np.ndarray, u_prev: np.ndarray) -> MpcSolution:
+        """Hard welfare bounds first; on infeasibility the softened problem (recorded)."""
+        t0 = time.perf_counter()
+        self._fill(d)
+        if self._solver is None:
+            P, self._pperm = _csc_perm(self._pr[: self._np], self._pc[: self._np], (self.nz, self.nz))
+            A, self._aperm = _csc_perm(self._ar[: self._na], self._ac[: self._na], (self.m, self.nz))
+            P.data = self._pv[: self._np][self._pperm]
+            A.data = self._av[: self._na][self._aperm]
+            q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
+            self._solver = osqp.OSQP()
+            self._solver.setup(
+                P,
+                q,
+                A,
+                lo,
+                hi,
+                verbose=False,
+                warm_starting=True,
+                polishing=False,
+                eps_abs=self.eps,
+                eps_rel=self.eps,
+                max_iter=self.max_iter,
+                adaptive_rho=True,
+                check_termination=10,
+            )
+        else:
+            q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
+            self._solver.update(
+                Px=self._pv[: self._np][self._pperm], Ax=self._av[: self._na][self._aperm], q=q, l=lo, u=hi
+            )
+        if self._x_ws is not None:
+            self._solver.warm_start(x=self._x_ws, y=self._y_ws)
+        iters = 0
+        softened = False
+        res = None
+        if not self._soft_first:
+            res = self._solver.solve()
+            iters = int(res.info.iter)
+        if res is None or res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            # hard welfare bounds infeasible (or not tried because they were a step ago)
+            softened = True
+            q, lo, hi = self.vectors(d, x0, u_prev, soft=True)
+            self._solver.update(l=lo, u=hi)
+            res = self._solver.solve()
+            iters += int(res.info.iter)
+        status = res.info.status
+        ok = res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        ms = 1e3 * (time.perf_counter() - t0)
+        if not ok or res.x is None or not np.all(np.isfinite(res.x)):
+            self._x_ws = None
+            self._y_ws = None
+            return MpcSolution(
+                u=np.tile(u_prev, (self.N, 1)),
+                x=np.tile(x0, (self.N, 1)),
+                slack=np.zeros((self.N, NS)),
+                status=str(status),
+                softened=softened,
+                iterations=iters,
+                solve_ms=ms,
+                objective=float("nan"),
+                notes=[f"QP not solved ({status}); holding the previous inputs"],
+            )
+        self._x_ws, self._y_ws = res.x.copy(), res.y.copy()
+        z = res.x
+        N = self.N
+        u = z[: NUQ * N].reshape(N, NUQ)
+        x = z[NUQ * N : (NUQ + NXR) * N].reshape(N, NXR)
+        s = np.maximum(z[(NUQ + NXR) * N :].reshape(N, NS), 0.0) * _SLACK_SCALE
+        # exact penalty: a softened solution without slack is the hard solution, so the
+        # next step tries the hard problem first again
+        self._soft_first = softened and bool(np.any(s > 1e-3 * _SLACK_SCALE))
+        return MpcSolution(
+            u=u.copy(),
+            x=x.copy(),
+            slack=s,
+            status=str(status),
+            softened=softened,
+            iterations=iters,
+            solve_ms=ms,
+            objective=float(res.info.obj_val),
+        )

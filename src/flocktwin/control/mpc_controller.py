@@ -1,0 +1,337 @@
+"""The edge MPC controller: 1-Hz EKF on the twin, welfare-constrained LTV MPC every 5 min.
+
+Per step it (1) takes the EKF estimate (physical state plus the augmented multipliers and
+NH3 emission), (2) builds the disturbance forecast from the weather service (or holds
+the measured outdoor air when none is connected), (3) predicts the nominal path under
+the previous solution shifted by one step and re-linearises every stage along it,
+(4) solves the QP, (5) applies the first move after a last clamp to the equipment
+limits. The reference is the cloud plan while one is valid, else the stored curve by
+flock age and time of day (the Ross table; no night offset by default).
+
+The side-wall inlets are not a QP variable: they follow the side-wall fans (static
+pressure control, as commercial controllers do), and close in tunnel mode.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from flocktwin import standards
+from flocktwin.config.control import ControlConfig
+from flocktwin.control.base import Controller, ControllerContext, ControllerError
+from flocktwin.control.ltv import NUQ, NXR, PHYS, Q_HT, Q_PAD, Q_SW, Q_TU, ltv_stages, nominal_path
+from flocktwin.control.mpc import LtvMpc, MpcSolution, MpcWeights, StageData
+from flocktwin.control.plan import Plan
+from flocktwin.testbed.interface import Measurements
+from flocktwin.twin import layout as T
+from flocktwin.twin.ekf import EKF
+from flocktwin.twin.observe import Observer, humidity_ratio_g_kg, start_ekf, wet_bulb_stull
+from flocktwin.twin.params import nominal_params
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SolveRecord:
+    """One MPC solve: what a user audits afterwards."""
+
+    t_s: float
+    status: str
+    softened: bool
+    iterations: int
+    solve_ms: float
+    slack_t_low_k: float
+    slack_t_high_k: float
+    slack_nh3_ppm: float
+    slack_co2_ppm: float
+    slack_rh_pct: float
+    reference_c: float
+    plan_used: bool
+
+
+def welfare_band(ctx_welfare, age_d: float) -> tuple[float, float]:
+    """Thermoneutral band for the age (or the fixed band preset). [°C]"""
+    w = ctx_welfare
+    if w.tnz_mode == "fixed":
+        return float(w.fixed_band_c[0]), float(w.fixed_band_c[1])
+    tgt = standards.target_temperature(age_d)
+    return tgt - w.tnz_below_k, tgt + w.tnz_above_k
+
+
+def chill_slope(age_d: float) -> float:
+    """Felt-temperature drop per m/s of air speed (SKOV factor scaled to 2 K/(m/s) at
+    six weeks, the curve controller's rule). [K/(m/s)]"""
+    return 2.0 * standards.chill_factor(age_d) / 3.0
+
+
+class MPCController(Controller):
+    """Welfare-constrained LTV MPC on the twin with a 1-Hz EKF (see module docstring)."""
+
+    def __init__(self, config: ControlConfig | None = None) -> None:
+        self.config = config or ControlConfig()
+        self.control_interval_s = self.config.mpc.dt_s
+        self.records: list[SolveRecord] = []
+        self.clamp_events: list[str] = []
+        self.plan: Plan | None = None
+        self.plan_rejections: list[str] = []
+
+    # -- setup
+    def reset(self, context: ControllerContext) -> None:
+        if context.design is None:
+            raise ControllerError("the MPC needs the house design data (ControllerContext.design)")
+        cfg = context.design
+        self.ctx = context
+        ws = context.weather
+        self.weather = ws
+        p_pa = ws.pressure_pa if ws is not None else 101325.0
+        t_ground = ws.annual_mean_c if ws is not None else 15.0
+        self.p = nominal_params(cfg, t_ground, p_pa)
+        self.names = [s.name for s in context.spec.measurements]
+        self.obs = Observer.for_config(cfg, self.names, p_pa)
+        m = self.config.mpc
+        self.N = m.horizon
+        self.dt = m.dt_s
+        self.mpc = LtvMpc(
+            self.N,
+            MpcWeights(m.q_temp, m.r_input, m.r_rate, m.slack_linear, m.slack_quadratic),
+            max_iter=m.max_iter,
+        )
+        eq = context.equipment
+        self.heater_kw = eq.heaters.capacity_kw
+        lim = {s.name: (s.min, s.max) for s in context.spec.inputs}
+        # QP bounds: equipment limits intersected with the contract's ranges
+        self.u_lo = np.zeros(NUQ)
+        self.u_hi = np.array(
+            [
+                min(1.0, lim["fan_sidewall"][1] / 100.0),
+                min(1.0, lim["fan_tunnel"][1] / 100.0),
+                min(1.0, lim["heater"][1] / self.heater_kw),
+                min(1.0, lim["pad"][1] / 100.0),
+            ]
+        )
+        self.limits = lim
+        self.power_kw = np.array(
+            [eq.sidewall_fans.count * eq.sidewall_fans.power_kw, eq.tunnel_fans.count * eq.tunnel_fans.power_kw]
+        )
+        self.pump_kw = eq.pads.pump_kw
+        self.area = context.geometry.tunnel_cross_section_m2
+        self.birds = context.flock.birds_placed
+        self.ekf: EKF | None = None
+        self.u_prev = np.zeros(NUQ)
+        self.U_seq: np.ndarray | None = None
+        self.w_last = np.zeros(T.NW)
+        self.records = []
+        self.clamp_events = []
+        self.plan = None
+        self.last_solution: MpcSolution | None = None
+
+    # -- estimation at the sensor rate
+    def observe(self, block: Measurements) -> None:
+        if block.values.shape[0] == 0:
+            return
+        ghi = self.weather.irradiance(block.t) if self.weather is not None else np.zeros(block.t.size)
+        U, W, Y = self.obs.arrays(block.names, block.values, ghi)
+        if self.ekf is None:
+            self.ekf = start_ekf(self.obs, Y, W, self.p, float(self.birds))
+        self.ekf.run(U, W, Y)
+        self.w_last = W[-1].copy()
+
+    def receive_plan(self, plan: Plan) -> bool:
+        """Accept a cloud plan if it is well formed; a bad plan is refused with a reason."""
+        reason = plan.problem()
+        if reason is not None:
+            self.plan_rejections.append(reason)
+            log.warning("plan refused: %s", reason)
+            return False
+        self.plan = plan
+        return True
+
+    def twin_snapshot(self) -> np.ndarray:
+        """The edge twin's state estimate (what soft sync sends to the cloud)."""
+        if self.ekf is None:
+            raise ControllerError("no estimate yet: observe() has not run")
+        return self.ekf.x.copy()
+
+    # -- the control step
+    def _disturbances(self, t_s: float, times: np.ndarray) -> np.ndarray:
+        W = np.tile(self.w_last, (times.size, 1))
+        if self.weather is not None:
+            fc = self.weather.forecast(t_s, times)
+            W[:, T.W_TOUT] = fc[:, 0]
+            W[:, T.W_WOUT] = humidity_ratio_g_kg(fc[:, 0], fc[:, 1], self.obs.p_pa)
+            W[:, T.W_TWB] = wet_bulb_stull(fc[:, 0], fc[:, 1])
+            W[:, T.W_GHI] = fc[:, 2]
+        W[:, T.W_AGE] = times / 86400.0
+        return W
+
+    def reference(self, t_s: float) -> tuple[float, bool]:
+        """Felt-temperature reference at t_s and whether a cloud plan supplied it. [°C]"""
+        if self.plan is not None and self.plan.covers(t_s):
+            return self.plan.reference_at(t_s), True
+        return standards.target_temperature(t_s / 86400.0), False
+
+    def stage_data(self, t_s: float, x0: np.ndarray) -> tuple[StageData, np.ndarray, bool]:
+        N, dt, m = self.N, self.dt, self.config.mpc
+        t_mid = t_s + dt * (np.arange(N) + 0.5)
+        t_end = t_s + dt * (np.arange(N) + 1.0)
+        W = self._disturbances(t_s, t_mid)
+        if self.U_seq is None:
+            Ubar = np.tile(self.u_prev, (N, 1))
+        else:
+            Ubar = np.vstack([self.U_seq[1:], self.U_seq[-1:]])
+        Ubar = np.clip(Ubar, self.u_lo, self.u_hi)
+        Xn = nominal_path(x0, Ubar, W, self.p, dt, m.substeps, self.heater_kw)
+        Ad = np.zeros((N, NXR, NXR))
+        Bd = np.zeros((N, NXR, NUQ))
+        cd = np.zeros((N, NXR))
+        Hrh = np.zeros((N, NXR))
+        rh0 = np.zeros(N)
+        ltv_stages(Xn, Ubar, W, self.p, dt, self.heater_kw, Ad, Bd, cd, Hrh, rh0)
+        # fan flow from the equipment data (air speed and the ventilation floor are about what
+        # the fans move; the EKF's theta_vent is about how well that air mixes with the house)
+        ev = self.p[T.P_VENT_EFF]
+        q_sw, q_tu = ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]
+        ages = t_end / 86400.0
+        slope = np.array([chill_slope(a) for a in ages])
+        gain = slope * q_tu / self.area
+        active = (Ubar[:, Q_TU] * q_tu / self.area > 0.05).astype(float)
+        refs = []
+        plan_used = False
+        lo = np.empty(N)
+        hi = np.empty(N)
+        for k, tk in enumerate(t_end):
+            r, used = self.reference(float(tk))
+            plan_used |= used
+            b_lo, b_hi = welfare_band(self.ctx.welfare, ages[k])
+            lo[k], hi[k] = b_lo + m.backoff_temp_k, b_hi - m.backoff_temp_k
+            refs.append(min(max(r, lo[k]), hi[k]))
+        wf = self.ctx.welfare
+        hours = (t_mid / 3600.0) % 24.0
+        tariff = self.config.tariff
+        el = np.array([tariff.electricity_price(h) for h in hours])
+        step_h = dt / 3600.0
+        cost = np.zeros((N, NUQ))
+        cost[:, Q_SW] = el * self.power_kw[0] * step_h
+        cost[:, Q_TU] = el * self.power_kw[1] * step_h
+        cost[:, Q_HT] = tariff.fuel_per_kwh_heat * self.heater_kw * step_h
+        cost[:, Q_PAD] = el * self.pump_kw * step_h
+        bw = np.array([standards.expected_weight(a) for a in ages])
+        q_min = np.array([standards.minimum_ventilation(b) for b in bw]) * self.birds / 3600.0
+        flow_min = np.maximum(m.min_vent_fraction * q_min - self.p[T.P_QLEAK], 0.0)
+        flow_min = np.minimum(flow_min, 0.9 * (q_sw * self.u_hi[Q_SW] + q_tu * self.u_hi[Q_TU]))
+        u_hi = np.tile(self.u_hi, (N, 1))
+        tgt = standards.target_temperature(t_s / 86400.0)
+        hot = x0[T.X_TA] > welfare_band(self.ctx.welfare, t_s / 86400.0)[1]
+        if not hot and float(np.mean(W[:, T.W_TOUT])) < tgt - m.tunnel_outdoor_margin_k:
+            # minimum-ventilation mode: ramp the tunnel down within the rate limit, pads off
+            ramp = self.u_prev[Q_TU] - m.max_rate_per_step[Q_TU] * (np.arange(N) + 1.0)
+            u_hi[:, Q_TU] = np.maximum(ramp, 0.0)
+            u_hi[:, Q_PAD] = np.maximum(self.u_prev[Q_PAD] - m.max_rate_per_step[Q_PAD] * (np.arange(N) + 1.0), 0.0)
+        d = StageData(
+            Ad=Ad,
+            Bd=Bd,
+            cd=cd,
+            Hrh=Hrh,
+            rh0=rh0,
+            chill_gain=gain,
+            chill_active=active,
+            chill_offset=slope * 0.05,
+            ref=np.array(refs),
+            t_lo=lo,
+            t_hi=hi,
+            nh3_max=np.full(N, wf.nh3_max_ppm - m.backoff_nh3_ppm),
+            co2_max=np.full(N, wf.co2_max_ppm - m.backoff_co2_ppm),
+            rh_max=np.full(N, wf.rh_max_pct - m.backoff_rh_pct),
+            u_lo=np.tile(self.u_lo, (N, 1)),
+            u_hi=u_hi,
+            rate=np.asarray(m.max_rate_per_step, dtype=float),
+            energy_cost=cost,
+            flow_coef=np.array([q_sw, q_tu]),
+            flow_min=flow_min,
+            vent_share=np.array([q_sw, q_tu]) / (q_sw + q_tu),
+            heat_vent_max=m.heat_vent_sum_max,
+        )
+        return d, Xn, plan_used
+
+    def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
+        if self.ekf is None:  # no observe() hook from this runner: estimate from this sample
+            vals = np.array([[y[n] for n in self.names]])
+            self.observe(Measurements(names=tuple(self.names), t=np.array([t_s]), values=vals))
+        assert self.ekf is not None
+        x0 = self.ekf.x.copy()
+        d, _Xn, plan_used = self.stage_data(t_s, x0)
+        sol = self.mpc.solve(d, x0[PHYS], self.u_prev)
+        self.last_solution = sol
+        for note in sol.notes:
+            log.warning("t=%.0f s: %s", t_s, note)
+        sm = sol.slack.max(axis=0)
+        self.records.append(
+            SolveRecord(
+                t_s=t_s,
+                status=sol.status,
+                softened=sol.softened,
+                iterations=sol.iterations,
+                solve_ms=sol.solve_ms,
+                slack_t_low_k=float(sm[0]),
+                slack_t_high_k=float(sm[1]),
+                slack_nh3_ppm=float(sm[2]),
+                slack_co2_ppm=float(sm[3]),
+                slack_rh_pct=float(sm[4]),
+                reference_c=float(d.ref[0]),
+                plan_used=plan_used,
+            )
+        )
+        u = np.clip(sol.u[0], self.u_lo, self.u_hi)
+        self.U_seq = np.clip(sol.u, self.u_lo, self.u_hi)
+        if u[Q_TU] < 0.02:
+            u[Q_PAD] = 0.0  # pads without tunnel flow only wet the litter
+        self.u_prev = u
+        return self.command(t_s, u)
+
+    def command(self, t_s: float, u: np.ndarray) -> dict[str, float]:
+        """Plant command from QP fractions, clamped to the contract's limits (logged if it bites)."""
+        inlet = 0.0 if u[Q_SW] < 1e-3 else min(100.0, 5.0 + 120.0 * u[Q_SW])
+        cmd = {
+            "fan_sidewall": 100.0 * float(u[Q_SW]),
+            "fan_tunnel": 100.0 * float(u[Q_TU]),
+            "inlet": inlet,
+            "heater": float(u[Q_HT]) * self.heater_kw,
+            "pad": 100.0 * float(u[Q_PAD]),
+        }
+        out = {}
+        for k, v in cmd.items():
+            lo, hi = self.limits[k]
+            c = min(max(v, lo), hi) if math.isfinite(v) else lo
+            if abs(c - v) > 1e-6 * max(1.0, abs(hi)):
+                self.clamp_events.append(f"t={t_s:.0f} s {k}: {v!r} -> {c}")
+            out[k] = c
+        return out
+
+    # -- summaries
+    def slack_summary(self) -> dict[str, float]:
+        """How often and how much the welfare bounds had to be softened."""
+        n = len(self.records)
+        soft = [r for r in self.records if r.softened]
+        used = [
+            r
+            for r in soft
+            if max(r.slack_t_low_k, r.slack_t_high_k, r.slack_nh3_ppm, r.slack_rh_pct) > 1e-3 or r.slack_co2_ppm > 0.1
+        ]
+        return {
+            "solves": float(n),
+            "softened_solves": float(len(soft)),
+            "slack_used_solves": float(len(used)),
+            "max_slack_t_low_k": max((r.slack_t_low_k for r in soft), default=0.0),
+            "max_slack_t_high_k": max((r.slack_t_high_k for r in soft), default=0.0),
+            "max_slack_nh3_ppm": max((r.slack_nh3_ppm for r in soft), default=0.0),
+            "max_slack_co2_ppm": max((r.slack_co2_ppm for r in soft), default=0.0),
+            "max_slack_rh_pct": max((r.slack_rh_pct for r in soft), default=0.0),
+            "solve_ms_median": float(np.median([r.solve_ms for r in self.records])) if n else 0.0,
+            "solve_ms_p99": float(np.percentile([r.solve_ms for r in self.records], 99)) if n else 0.0,
+            "unsolved": float(sum(1 for r in self.records if "solved" not in r.status)),
+        }

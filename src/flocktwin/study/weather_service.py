@@ -1,0 +1,47 @@
+"""A weather service for controllers: irradiance nowcast and forecasts with realistic error.
+
+A farm's controller gets its outdoor temperature and humidity from its own sensors and
+irradiance and forecasts from a weather service. On the testbed the service reads the
+scenario's weather file and adds forecast error that grows with lead time (seeded): the
+controller never sees the house's state through it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flocktwin.testbed.weather import GHI, RH_OUT, T_OUT, Weather
+
+
+class TestbedWeatherService:
+    """Irradiance nowcast (±10 %) and forecasts issued at any time (AR(1) temperature error:
+    SD ~0.5 K at 1 h, ~1.5 K at 6 h, ``day_ahead_sd_c`` by 24 h; RH ±5 %; irradiance ±30 %)."""
+
+    __test__ = False
+
+    def __init__(self, weather: Weather, rng: np.random.Generator, day_ahead_sd_c: float = 1.5) -> None:
+        self._w = weather
+        self._rng = rng
+        self.day_ahead_sd_c = day_ahead_sd_c
+        self.pressure_pa = weather.pressure_pa
+        self.annual_mean_c = weather.annual_mean_c
+
+    def irradiance(self, t_s: np.ndarray) -> np.ndarray:
+        """Global horizontal irradiance nowcast (satellite-derived class). [W/m²]"""
+        return np.clip(self._w.at(t_s, GHI) * (1.0 + self._rng.normal(0.0, 0.1)), 0.0, None)
+
+    def forecast(self, issued_s: float, t_s: np.ndarray) -> np.ndarray:
+        """(n, 3): outdoor temperature [°C], RH [%], GHI [W/m²] forecast at t_s, issued at issued_s."""
+        t_s = np.asarray(t_s, dtype=float)
+        lead_h = np.maximum(t_s - issued_s, 0.0) / 3600.0
+        sd = np.minimum(0.3 + 0.25 * lead_h, self.day_ahead_sd_c)
+        # one smooth error path per issue: AR(1) in lead time
+        e = np.zeros(t_s.size)
+        z = self._rng.normal(0.0, 1.0, t_s.size)
+        for k in range(t_s.size):
+            e[k] = (0.9 * e[k - 1] if k else 0.0) + np.sqrt(1 - 0.81) * z[k]
+        out = np.empty((t_s.size, 3))
+        out[:, 0] = self._w.at(t_s, T_OUT) + sd * e
+        out[:, 1] = np.clip(self._w.at(t_s, RH_OUT) * (1.0 + 0.05 * self._rng.normal()), 5.0, 100.0)
+        out[:, 2] = np.clip(self._w.at(t_s, GHI) * (1.0 + 0.3 * self._rng.normal()), 0.0, None)
+        return out
