@@ -56,7 +56,7 @@ def expm_pade(M):
         sign = -sign
         num += _PADE6[j] * P
         den += sign * _PADE6[j] * P
-    E = np.linalg.solve(den, num)
+    E = np.ascontiguousarray(np.linalg.solve(den, num))
     for _ in range(sq):
         E = E @ E
     return E
@@ -117,7 +117,7 @@ def ltv_stages(Xn, Uq, Wd, p, dt, heater_kw, Ad, Bd, cd, Hrh, rh0):
                 M[i, NXR + j] = b * dt
                 ci -= b * Uq[k, j]
             M[i, NXR + NUQ] = ci * dt
-        Phi = expm_pade(M)
+        Phi = expm_pade(M)  # M is C-contiguous
         for i in range(NXR):
             for j in range(NXR):
                 Ad[k, i, j] = Phi[i, j]

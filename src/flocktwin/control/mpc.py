@@ -231,19 +231,34 @@ def _p_triplets(N, q, r_in, r_rate, sq, cg, ca, rows, cols, vals):
     return n
 
 
-def _csc_perm(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
-    """CSC pattern of the triplets and the permutation from triplet order to CSC data order."""
-    m = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=shape).tocsc()
-    if m.nnz != rows.size:
-        raise RuntimeError("duplicate entries in the QP pattern")
-    perm = m.data.astype(np.int64) - 1
-    return m, perm
+def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+    """CSC pattern of the triplets and, per triplet, its slot in the CSC data array
+    (duplicates share a slot and are summed)."""
+    keys = cols.astype(np.int64) * shape[0] + rows.astype(np.int64)
+    ukeys, slot = np.unique(keys, return_inverse=True)  # column-major order = CSC order
+    r, c = ukeys % shape[0], ukeys // shape[0]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=shape[1]))])
+    # built from indptr/indices so that structural zeros stay in the pattern
+    m = sp.csc_matrix((np.zeros(ukeys.size), r, indptr), shape=shape)
+    return m, slot
+
+
+def _csc_data(slot: np.ndarray, vals: np.ndarray, nnz: int) -> np.ndarray:
+    return np.bincount(slot, weights=vals, minlength=nnz)
 
 
 class LtvMpc:
     """The QP of one MPC step, kept in an OSQP workspace across steps."""
 
-    def __init__(self, N: int, weights: MpcWeights, max_iter: int = 4000, eps: float = 1e-4) -> None:
+    def __init__(
+        self,
+        N: int,
+        weights: MpcWeights,
+        max_iter: int = 4000,
+        eps: float = 1e-4,
+        terminal: np.ndarray | None = None,
+    ) -> None:
+        """terminal: optional (5, 5) PSD weight on the last predicted state, x_Nᵀ P_f x_N."""
         self.N = N
         self.w = weights
         self.nz = (NUQ + NXR + NS) * N
@@ -256,6 +271,7 @@ class LtvMpc:
         self._pr = np.zeros(npp, dtype=np.int64)
         self._pc = np.zeros(npp, dtype=np.int64)
         self._pv = np.zeros(npp)
+        self.terminal = None if terminal is None else np.asarray(terminal, dtype=float)
         self._solver: osqp.OSQP | None = None
         self.max_iter = max_iter
         self.eps = eps
@@ -265,11 +281,23 @@ class LtvMpc:
 
     # -- data
     def matrices(self, d: StageData) -> tuple[sp.csc_matrix, sp.csc_matrix]:
-        """(P, A) as CSC matrices for these stage data (also used by the CVXPY cross-check)."""
-        self._fill(d)
-        P = sp.coo_matrix((self._pv[: self._np], (self._pr[: self._np], self._pc[: self._np])), (self.nz, self.nz))
-        A = sp.coo_matrix((self._av[: self._na], (self._ar[: self._na], self._ac[: self._na])), (self.m, self.nz))
+        """(P upper triangle, A) as CSC matrices for these stage data."""
+        pr, pc, pv, ar, ac, av = self._triplets(d)
+        P = sp.coo_matrix((pv, (pr, pc)), (self.nz, self.nz))
+        A = sp.coo_matrix((av, (ar, ac)), (self.m, self.nz))
         return P.tocsc(), A.tocsc()
+
+    def _triplets(self, d: StageData) -> tuple[np.ndarray, ...]:
+        self._fill(d)
+        pr, pc, pv = self._pr[: self._np], self._pc[: self._np], self._pv[: self._np]
+        if self.terminal is not None:
+            base = NUQ * self.N + NXR * (self.N - 1)
+            iu, ju = np.triu_indices(NXR)
+            w = 2.0 * self.terminal[iu, ju]
+            pr = np.concatenate([pr, base + iu])
+            pc = np.concatenate([pc, base + ju])
+            pv = np.concatenate([pv, w])
+        return pr, pc, pv, self._ar[: self._na], self._ac[: self._na], self._av[: self._na]
 
     def _fill(self, d: StageData) -> None:
         w = self.w
@@ -357,13 +385,14 @@ class LtvMpc:
     def solve(self, d: StageData, x0: np.ndarray, u_prev: np.ndarray) -> MpcSolution:
         """Hard welfare bounds first; on infeasibility the softened problem (recorded)."""
         t0 = time.perf_counter()
-        self._fill(d)
+        pr, pc, pv, ar, ac, av = self._triplets(d)
+        q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
         if self._solver is None:
-            P, self._pperm = _csc_perm(self._pr[: self._np], self._pc[: self._np], (self.nz, self.nz))
-            A, self._aperm = _csc_perm(self._ar[: self._na], self._ac[: self._na], (self.m, self.nz))
-            P.data = self._pv[: self._np][self._pperm]
-            A.data = self._av[: self._na][self._aperm]
-            q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
+            P, self._pslot = _csc_pattern(pr, pc, (self.nz, self.nz))
+            A, self._aslot = _csc_pattern(ar, ac, (self.m, self.nz))
+            P.data = _csc_data(self._pslot, pv, P.nnz)
+            A.data = _csc_data(self._aslot, av, A.nnz)
+            self._pnnz, self._annz = P.nnz, A.nnz
             self._solver = osqp.OSQP()
             self._solver.setup(
                 P,
@@ -381,9 +410,8 @@ class LtvMpc:
                 check_termination=10,
             )
         else:
-            q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
             self._solver.update(
-                Px=self._pv[: self._np][self._pperm], Ax=self._av[: self._na][self._aperm], q=q, l=lo, u=hi
+                Px=_csc_data(self._pslot, pv, self._pnnz), Ax=_csc_data(self._aslot, av, self._annz), q=q, l=lo, u=hi
             )
         if self._x_ws is not None:
             self._solver.warm_start(x=self._x_ws, y=self._y_ws)
@@ -391,14 +419,14 @@ class LtvMpc:
         softened = False
         res = None
         if not self._soft_first:
-            res = self._solver.solve()
+            res = self._solver.solve(raise_error=False)
             iters = int(res.info.iter)
         if res is None or res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             # hard welfare bounds infeasible (or not tried because they were a step ago)
             softened = True
             q, lo, hi = self.vectors(d, x0, u_prev, soft=True)
             self._solver.update(l=lo, u=hi)
-            res = self._solver.solve()
+            res = self._solver.solve(raise_error=False)
             iters += int(res.info.iter)
         status = res.info.status
         ok = res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)

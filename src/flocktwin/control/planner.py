@@ -31,7 +31,7 @@ class DayAheadPlanner:
         mpc = cfg.mpc.model_copy(
             update={
                 "dt_s": pl.dt_s,
-                "horizon": int(round(pl.horizon_h * 3600.0 / pl.dt_s)),
+                "horizon": round(pl.horizon_h * 3600.0 / pl.dt_s),
                 "q_temp": q_temp,
                 "max_rate_per_step": (1.0, 1.0, 1.0, 1.0),
                 "substeps": max(cfg.mpc.substeps, int(pl.dt_s / 30.0)),
