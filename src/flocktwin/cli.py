@@ -50,7 +50,10 @@ def _kpi_table(title: str, kpis: dict[str, float], keys: list[str] | None = None
     t.add_column("value", justify="right")
     for k in keys or list(kpis):
         v = kpis[k]
-        t.add_row(k, f"{v:,.2f}" if abs(v) < 1e6 else f"{v:,.0f}")
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            t.add_row(k, str(v))
+        else:
+            t.add_row(k, f"{v:,.2f}" if abs(v) < 1e6 else f"{v:,.0f}")
     return t
 
 
@@ -443,6 +446,56 @@ def bench_ekf(
         typer.echo(json.dumps(res, indent=2))
         return
     console.print(_kpi_table("EKF benchmark (one core)", res))
+
+
+@bench_app.command("mpc")
+def bench_mpc(
+    hours: Annotated[float, typer.Option(help="Hours of winter closed loop per horizon.")] = 24.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """MPC solve time (median, p99) for N = 6, 12, 24 on one core, with a CVXPY cross-check."""
+    from flocktwin.bench_control import bench_mpc as run
+
+    res = run(hours=hours)
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    t = Table(title=f"MPC benchmark ({res['pinning']}, {hours:g} h winter closed loop)")
+    for c in ("N", "solves", "qp median ms", "qp p99 ms", "step median ms", "step p99 ms", "softened"):
+        t.add_column(c, justify="right")
+    for n, r in res["horizons"].items():
+        t.add_row(
+            n,
+            str(r["solves"]),
+            f"{r['qp_ms_median']:.3f}",
+            f"{r['qp_ms_p99']:.3f}",
+            f"{r['step_ms_median']:.3f}",
+            f"{r['step_ms_p99']:.3f}",
+            f"{100 * r['softened_share']:.0f} %",
+        )
+    console.print(t)
+    if "cvxpy_check" in res:
+        c = res["cvxpy_check"]
+        console.print(
+            f"CVXPY (Clarabel) vs OSQP at N=12: max input difference {c['max_input_difference']:.2e} -> "
+            f"{'agree' if c['agree'] else 'DISAGREE'}"
+        )
+    console.print(f"goal: {res['goal']}")
+
+
+@bench_app.command("loop")
+def bench_loop(
+    days: Annotated[float, typer.Option(help="Simulated days.")] = 42.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Wall time of the full closed loop (1-Hz plant, sensors, EKF; MPC every 5 min)."""
+    from flocktwin.bench_control import bench_loop as run
+
+    res = run(days=days)
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    console.print(_kpi_table("closed-loop benchmark", res))
 
 
 def main() -> None:  # pragma: no cover

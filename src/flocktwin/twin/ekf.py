@@ -100,49 +100,39 @@ def _loo_residual(c, g, groups, flags, yrow, pos):
     """Residual of channel c against a smooth profile through the group's other healthy
     channels along the house axis (spatial consistency): a parabola through five or more
     others (tunnel and inlet jets make the profile curved, not straight), else a line
-    through three or four; NaN if fewer than 3 others."""
-    xs = np.empty(yrow.shape[0])
-    ys = np.empty(yrow.shape[0])
+    through three or four; NaN if fewer than 3 others. Allocation-free (runs per channel
+    per sample): normal equations on positions scaled to the house length, Cramer's rule."""
     n = 0
+    s0 = s1 = s2 = s3 = s4 = 0.0
+    b0 = b1 = b2 = 0.0
     for j in range(yrow.shape[0]):
         if j == c or groups[j] != g or flags[j] or np.isnan(yrow[j]):
             continue
-        xs[n] = pos[j]
-        ys[n] = yrow[j]
+        t = pos[j] * 0.01
+        y = yrow[j]
         n += 1
+        s0 += 1.0
+        s1 += t
+        s2 += t * t
+        s3 += t * t * t
+        s4 += t * t * t * t
+        b0 += y
+        b1 += t * y
+        b2 += t * t * y
     if n < 3:
         return np.nan
-    deg = 2 if n >= 5 else 1
-    # least squares by normal equations on centred, scaled positions
-    x0 = 0.0
-    for i in range(n):
-        x0 += xs[i]
-    x0 /= n
-    sc = 1e-9
-    for i in range(n):
-        sc = max(sc, abs(xs[i] - x0))
-    m = deg + 1
-    G = np.zeros((m, m))
-    b = np.zeros(m)
-    for i in range(n):
-        t = (xs[i] - x0) / sc
-        pw = np.ones(m)
-        for d in range(1, m):
-            pw[d] = pw[d - 1] * t
-        for a in range(m):
-            b[a] += pw[a] * ys[i]
-            for e in range(m):
-                G[a, e] += pw[a] * pw[e]
-    for a in range(m):
-        G[a, a] += 1e-9
-    coef = np.linalg.solve(G, b)
-    t = (pos[c] - x0) / sc
-    pred = 0.0
-    pw_c = 1.0
-    for d in range(m):
-        pred += coef[d] * pw_c
-        pw_c *= t
-    return yrow[c] - pred
+    tc = pos[c] * 0.01
+    if n >= 5:
+        det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+        if abs(det) > 1e-12:
+            a0 = (b0 * (s2 * s4 - s3 * s3) - s1 * (b1 * s4 - s3 * b2) + s2 * (b1 * s3 - s2 * b2)) / det
+            a1 = (s0 * (b1 * s4 - s3 * b2) - b0 * (s1 * s4 - s3 * s2) + s2 * (s1 * b2 - b1 * s2)) / det
+            a2 = (s0 * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * (s1 * s3 - s2 * s2)) / det
+            return yrow[c] - (a0 + a1 * tc + a2 * tc * tc)
+    den = s0 * s2 - s1 * s1
+    a1 = (s0 * b1 - s1 * b0) / den if den > 1e-12 else 0.0
+    a0 = (b0 - a1 * s1) / s0
+    return yrow[c] - (a0 + a1 * tc)
 
 
 @njit(cache=True)
