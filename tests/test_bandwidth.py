@@ -33,6 +33,6 @@ def test_phase2_quick(tmp_path):
     assert naive["mb_per_day"] > 100 * rep["scenarios"]["edge_first"]["mb_per_day"]
 
 
-def test_phase3_not_available_yet(tmp_path):
-    r = CliRunner().invoke(app, ["study", "--phase", "3", "--out", str(tmp_path)])
-    assert r.exit_code == 2 and "phase 3" in r.output
+def test_unknown_phase_is_refused(tmp_path):
+    r = CliRunner().invoke(app, ["study", "--phase", "4", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--phase must be 1, 2 or 3" in r.output

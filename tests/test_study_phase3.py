@@ -1,0 +1,77 @@
+"""Phase 3 end to end (quick study through the CLI) and the MPC's equipment-limit guarantee."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from flocktwin.cli import app
+from flocktwin.config import load_preset
+from flocktwin.config.control import ControlConfig
+from flocktwin.control.base import controller_context
+from flocktwin.control.mpc_controller import MPCController
+from flocktwin.control.plan import Plan
+from flocktwin.study.phase3 import missing_kpis
+from flocktwin.study.weather_service import TestbedWeatherService
+from flocktwin.testbed.house import make_house
+
+
+@pytest.mark.slow
+def test_quick_study_writes_plausible_kpis(tmp_path):
+    res = CliRunner().invoke(app, ["study", "--quick", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    st = json.loads((tmp_path / "study.json").read_text())
+    assert missing_kpis(st) == []
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "kpis.png").stat().st_size > 10_000
+    for ctl in ("rbc", "curve", "mpc"):
+        for season in ("winter", "summer"):
+            m = st[ctl][season]["mean"]
+            assert 0.0 <= m["time_in_tnz_pct"] <= 100.0
+            # Ross 308 day-2 weight is ~70 g (Aviagen 2022: 44 g at hatch, 213 g at 7 d)
+            assert 55.0 <= m["final_body_weight_g"] <= 110.0
+            assert m["energy_total_kwh"] > 0.0 and m["mortality_pct"] < 3.0
+            assert m["nh3_hours_over_20ppm"] <= 48.0
+    mpc = st["mpc"]
+    for season in ("winter", "summer"):
+        m = mpc[season]["mean"]
+        assert m["input_clip_events"] == 0.0  # never asked the plant for anything outside its limits
+        assert m["nh3_hours_over_20ppm"] == 0.0  # welfare constraints hold while the twin tracks
+        assert m["co2_hours_over_3000ppm"] <= 1.0
+        assert mpc[season]["mpc"]["clamp_events"] == 0.0
+    # summer days 0-2 are mild: the MPC keeps the chicks in their (age) band all the time but
+    # the first warm-up hours; a 2-K band around the Ross target
+    assert mpc["summer"]["mean"]["time_in_tnz_pct"] >= 95.0
+
+
+def test_mpc_never_commands_outside_limits_whatever_plan_or_config():
+    cfg = load_preset("default", {"scenario": {"days": 0.5}})
+    house = make_house(cfg, 2)
+    cc = ControlConfig()
+    # an aggressive tuning: no rate limit, the logic constraint relaxed to its maximum
+    cc = cc.model_copy(
+        update={"mpc": cc.mpc.model_copy(update={"max_rate_per_step": (1.0, 1.0, 1.0, 1.0), "heat_vent_sum_max": 2.0})}
+    )
+    ctl = MPCController(cc)
+    ctl.reset(controller_context(house, TestbedWeatherService(house.weather, np.random.default_rng(1))))
+    bad = Plan(issued_s=0.0, t0_s=0.0, dt_s=3600.0, reference_c=np.array([100.0] * 24))
+    assert not ctl.receive_plan(bad)
+    assert "outside" in ctl.plan_rejections[-1]
+    nan_plan = Plan(issued_s=0.0, t0_s=0.0, dt_s=3600.0, reference_c=np.array([np.nan, 30.0]))
+    assert not ctl.receive_plan(nan_plan)
+    hot = Plan(issued_s=0.0, t0_s=0.0, dt_s=3600.0, reference_c=np.full(24, 39.0))  # well formed, too hot
+    assert ctl.receive_plan(hot)
+    lim = {s.name: (s.min, s.max) for s in house.spec.inputs}
+    y = house.advance({}, 1.0)
+    ctl.observe(y)
+    while house.t < 0.5 * 86400.0:
+        u = ctl.step(house.t, y.latest())
+        for k, v in u.items():
+            assert lim[k][0] <= v <= lim[k][1], (k, v)
+        # the plan's 39 °C is clipped into the welfare band before it becomes a reference
+        assert ctl.records[-1].reference_c <= 32.0 + 1e-9
+        y = house.advance(u, 300.0)
+        ctl.observe(y)
+    assert house.clip_count == 0
