@@ -8,7 +8,7 @@ keys are rejected, as everywhere.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
@@ -77,6 +77,13 @@ class MpcConfig(_Strict):
         " or the house is above its band: cold tunnel air chills the pad end. [K]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
+    eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
+    welfare_strategy: Literal["hard_then_soft", "exact_penalty"] = Field(
+        "hard_then_soft",
+        description="'hard_then_soft': solve with hard welfare bounds, soften only if infeasible;"
+        " 'exact_penalty': one softened solve whose penalty exceeds every multiplier, which returns the"
+        " hard solution whenever one exists (Kerrigan & Maciejowski 2000) and skips infeasibility detection.",
+    )
     max_iter: int = Field(4000, ge=10, le=100000, description="OSQP iteration cap. [-]")
 
 
@@ -85,6 +92,14 @@ class PlannerConfig(_Strict):
 
     dt_s: float = Field(3600.0, ge=600, le=7200, description="Planning step. [s]")
     horizon_h: float = Field(24.0, ge=6, le=72, description="Planning horizon. [h]")
+    reference_band_k: float = Field(
+        0.0,
+        ge=0,
+        le=3,
+        description="The plan may move the reference at most this far from the Ross target. 0 = comfort first"
+        " (measured: ±0.5 K saved 13 % energy in winter and cost 5.5 points of TNZ, see docs/mpc.md). [K]",
+    )
+    q_temp: float = Field(0.02, ge=0, le=1e3, description="Comfort weight of the planner. [$/K² per step]")
     forecast_error_c: float = Field(1.5, ge=0, le=10, description="Day-ahead forecast error (1 σ) of T_out. [K]")
 
 

@@ -257,6 +257,7 @@ class LtvMpc:
         max_iter: int = 4000,
         eps: float = 1e-4,
         terminal: np.ndarray | None = None,
+        strategy: str = "hard_then_soft",
     ) -> None:
         """terminal: optional (5, 5) PSD weight on the last predicted state, x_Nᵀ P_f x_N."""
         self.N = N
@@ -278,6 +279,9 @@ class LtvMpc:
         self._x_ws: np.ndarray | None = None
         self._y_ws: np.ndarray | None = None
         self._soft_first = False  # the last QP needed slack: start from the softened one
+        if strategy not in ("hard_then_soft", "exact_penalty"):
+            raise ValueError(f"unknown welfare strategy {strategy!r}")
+        self.strategy = strategy
 
     # -- data
     def matrices(self, d: StageData) -> tuple[sp.csc_matrix, sp.csc_matrix]:
@@ -386,7 +390,8 @@ class LtvMpc:
         """Hard welfare bounds first; on infeasibility the softened problem (recorded)."""
         t0 = time.perf_counter()
         pr, pc, pv, ar, ac, av = self._triplets(d)
-        q, lo, hi = self.vectors(d, x0, u_prev, soft=False)
+        soft0 = self._soft_first or self.strategy == "exact_penalty"
+        q, lo, hi = self.vectors(d, x0, u_prev, soft=soft0)
         if self._solver is None:
             P, self._pslot = _csc_pattern(pr, pc, (self.nz, self.nz))
             A, self._aslot = _csc_pattern(ar, ac, (self.m, self.nz))
@@ -415,14 +420,11 @@ class LtvMpc:
             )
         if self._x_ws is not None:
             self._solver.warm_start(x=self._x_ws, y=self._y_ws)
-        iters = 0
-        softened = False
-        res = None
-        if not self._soft_first:
-            res = self._solver.solve(raise_error=False)
-            iters = int(res.info.iter)
-        if res is None or res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            # hard welfare bounds infeasible (or not tried because they were a step ago)
+        res = self._solver.solve(raise_error=False)
+        iters = int(res.info.iter)
+        softened = soft0
+        if not soft0 and res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            # hard welfare bounds infeasible: the softened problem
             softened = True
             q, lo, hi = self.vectors(d, x0, u_prev, soft=True)
             self._solver.update(l=lo, u=hi)
@@ -454,6 +456,8 @@ class LtvMpc:
         # exact penalty: a softened solution without slack is the hard solution, so the
         # next step tries the hard problem first again
         self._soft_first = softened and bool(np.any(s > 1e-3 * _SLACK_SCALE))
+        if self.strategy == "exact_penalty":
+            softened = bool(np.any(s > 1e-3 * _SLACK_SCALE))  # slack in use = softened
         return MpcSolution(
             u=u.copy(),
             x=x.copy(),

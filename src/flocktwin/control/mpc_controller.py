@@ -100,6 +100,8 @@ class MPCController(Controller):
             self.N,
             MpcWeights(m.q_temp, m.r_input, m.r_rate, m.slack_linear, m.slack_quadratic),
             max_iter=m.max_iter,
+            eps=m.eps,
+            strategy=m.welfare_strategy,
         )
         eq = context.equipment
         self.heater_kw = eq.heaters.capacity_kw
@@ -197,31 +199,38 @@ class MPCController(Controller):
         ev = self.p[T.P_VENT_EFF]
         q_sw, q_tu = ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]
         ages = t_end / 86400.0
-        slope = np.array([chill_slope(a) for a in ages])
+        slope = 2.0 * np.interp(ages, standards.CHILL_DAYS, standards.CHILL_FACTOR) / 3.0  # = chill_slope
         gain = slope * q_tu / self.area
         active = (Ubar[:, Q_TU] * q_tu / self.area > 0.05).astype(float)
-        refs = []
-        plan_used = False
-        lo = np.empty(N)
-        hi = np.empty(N)
-        for k, tk in enumerate(t_end):
-            r, used = self.reference(float(tk))
-            plan_used |= used
-            b_lo, b_hi = welfare_band(self.ctx.welfare, ages[k])
-            lo[k], hi[k] = b_lo + m.backoff_temp_k, b_hi - m.backoff_temp_k
-            refs.append(min(max(r, lo[k]), hi[k]))
+        target = np.interp(ages, standards.TARGET_DAYS, standards.TARGET_C)
         wf = self.ctx.welfare
+        if wf.tnz_mode == "fixed":
+            lo = np.full(N, float(wf.fixed_band_c[0]))
+            hi = np.full(N, float(wf.fixed_band_c[1]))
+        else:
+            lo, hi = target - wf.tnz_below_k, target + wf.tnz_above_k
+        lo, hi = lo + m.backoff_temp_k, hi - m.backoff_temp_k
+        plan_used = self.plan is not None and self.plan.covers(float(t_end[0]))
+        if plan_used:
+            assert self.plan is not None
+            covered = np.array([self.plan.covers(float(tk)) for tk in t_end])
+            ref = np.where(covered, [self.plan.reference_at(float(tk)) for tk in t_end], target)
+        else:
+            ref = target
+        refs = np.minimum(np.maximum(ref, lo), hi)
         hours = (t_mid / 3600.0) % 24.0
         tariff = self.config.tariff
-        el = np.array([tariff.electricity_price(h) for h in hours])
+        a, b = tariff.peak_hours
+        peak = (hours >= a) & (hours < b) if a <= b else ((hours >= a) | (hours < b))
+        el = np.where(peak, tariff.electricity_peak_per_kwh, tariff.electricity_per_kwh)
         step_h = dt / 3600.0
         cost = np.zeros((N, NUQ))
         cost[:, Q_SW] = el * self.power_kw[0] * step_h
         cost[:, Q_TU] = el * self.power_kw[1] * step_h
         cost[:, Q_HT] = tariff.fuel_per_kwh_heat * self.heater_kw * step_h
         cost[:, Q_PAD] = el * self.pump_kw * step_h
-        bw = np.array([standards.expected_weight(a) for a in ages])
-        q_min = np.array([standards.minimum_ventilation(b) for b in bw]) * self.birds / 3600.0
+        bw = np.interp(ages, standards.WEIGHT_DAYS, standards.WEIGHT_KG)
+        q_min = np.interp(bw, standards.MINVENT_KG, standards.MINVENT_M3_H) * self.birds / 3600.0
         flow_min = np.maximum(m.min_vent_fraction * q_min - self.p[T.P_QLEAK], 0.0)
         flow_min = np.minimum(flow_min, 0.9 * (q_sw * self.u_hi[Q_SW] + q_tu * self.u_hi[Q_TU]))
         u_hi = np.tile(self.u_hi, (N, 1))
@@ -241,7 +250,7 @@ class MPCController(Controller):
             chill_gain=gain,
             chill_active=active,
             chill_offset=slope * 0.05,
-            ref=np.array(refs),
+            ref=refs,
             t_lo=lo,
             t_hi=hi,
             nh3_max=np.full(N, wf.nh3_max_ppm - m.backoff_nh3_ppm),

@@ -15,9 +15,10 @@ import time
 
 import numpy as np
 
+from flocktwin import standards
 from flocktwin.config.control import ControlConfig
 from flocktwin.control.base import ControllerContext
-from flocktwin.control.ltv import Q_TU, R_TA
+from flocktwin.control.ltv import PHYS, Q_TU, R_TA
 from flocktwin.control.mpc_controller import MPCController
 from flocktwin.control.plan import Plan
 
@@ -25,9 +26,11 @@ from flocktwin.control.plan import Plan
 class DayAheadPlanner:
     """Plans felt-temperature references with the MPC machinery on an hourly grid."""
 
-    def __init__(self, context: ControllerContext, config: ControlConfig | None = None, q_temp: float = 0.02) -> None:
+    def __init__(self, context: ControllerContext, config: ControlConfig | None = None) -> None:
         cfg = config or ControlConfig()
         pl = cfg.planner
+        self.band_k = pl.reference_band_k
+        q_temp = pl.q_temp
         mpc = cfg.mpc.model_copy(
             update={
                 "dt_s": pl.dt_s,
@@ -48,9 +51,12 @@ class DayAheadPlanner:
             c.u_prev = np.asarray(u_now, dtype=float)
         c.U_seq = None
         d, _Xn, _ = c.stage_data(t_s, np.asarray(x_twin, dtype=float))
-        sol = c.mpc.solve(d, x_twin[[0, 1, 2, 3, 4]], c.u_prev)
+        sol = c.mpc.solve(d, np.asarray(x_twin, dtype=float)[PHYS], c.u_prev)
         felt = sol.x[:, R_TA] - d.chill_gain * d.chill_active * sol.u[:, Q_TU] + d.chill_offset * d.chill_active
         felt = np.clip(felt, d.t_lo, d.t_hi)
+        ages = (t_s + c.dt * (np.arange(c.N) + 1.0)) / 86400.0
+        target = np.interp(ages, standards.TARGET_DAYS, standards.TARGET_C)
+        felt = np.clip(felt, target - self.band_k, target + self.band_k)
         cost = float(np.sum(d.energy_cost * sol.u))
         return Plan(
             issued_s=t_s,

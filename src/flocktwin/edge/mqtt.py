@@ -1,7 +1,9 @@
 """MQTT transport for the sync protocol (paho-mqtt 2.x, QoS 1, persistent sessions).
 
 Topics: the edge publishes frames on ``flocktwin/<farm>/up``; the cloud acknowledges on
-``flocktwin/<farm>/ack`` with its stored watermark, which alone lets the edge delete
+``flocktwin/<farm>/ack`` with its stored watermark and sends plans, hard-sync requests
+and parameter updates on ``flocktwin/<farm>/down``; live data follows Sparkplug B on
+``spBv1.0/flocktwin/...``. The acknowledgement is the cloud's stored watermark, which alone lets the edge delete
 records from its outbox (a PUBACK only proves the broker got the message). Both sides
 keep their sessions (clean_session=False) and reconnect by themselves; control never
 waits on this link.
@@ -11,12 +13,22 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 from collections.abc import Callable
 
 import paho.mqtt.client as mqtt
 
 from flocktwin.edge.outbox import Outbox
-from flocktwin.edge.protocol import Ack, FrameDecoder, ProtocolError, decode, encode
+from flocktwin.edge.protocol import (
+    Ack,
+    FrameDecoder,
+    HardSyncRequest,
+    ParameterUpdate,
+    ProtocolError,
+    SetpointPlan,
+    decode,
+    encode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +39,13 @@ def up_topic(farm: str) -> str:
 
 def ack_topic(farm: str) -> str:
     return f"flocktwin/{farm}/ack"
+
+
+def down_topic(farm: str) -> str:
+    return f"flocktwin/{farm}/down"
+
+
+DOWN_KINDS = (SetpointPlan, HardSyncRequest, ParameterUpdate)
 
 
 def _client(client_id: str, username: str | None, password: str | None) -> mqtt.Client:
@@ -56,13 +75,20 @@ class EdgeMqtt:
         port: int = 1883,
         username: str | None = None,
         password: str | None = None,
+        will: tuple[str, bytes, int, bool] | None = None,
+        on_connected: Callable[[EdgeMqtt], None] | None = None,
     ) -> None:
         self.outbox = outbox
         self.farm = farm
         self.connected = threading.Event()
         self.acks = 0
+        self.rejected_down = 0
+        self.inbox: deque = deque(maxlen=1000)  # cloud -> edge messages for the control loop
+        self._on_connected = on_connected
         self._lock = threading.Lock()
         self.c = _client(f"edge-{farm}", username, password)
+        if will is not None:
+            self.c.will_set(will[0], will[1], qos=will[2], retain=will[3])
         self.c.on_connect = self._on_connect
         self.c.on_disconnect = lambda c, u, f, rc, p: self.connected.clear()
         self.c.on_message = self._on_message
@@ -73,10 +99,31 @@ class EdgeMqtt:
         if rc.is_failure:
             log.warning("edge %s: broker refused the connection: %s", self.farm, rc)
             return
-        c.subscribe(ack_topic(self.farm), qos=1)
+        c.subscribe([(ack_topic(self.farm), 1), (down_topic(self.farm), 1)])
         self.connected.set()
+        if self._on_connected is not None:
+            self._on_connected(self)
+
+    def publish_live(self, topic: str, payload: bytes, qos: int = 0, retain: bool = False) -> bool:
+        """Live data (Sparkplug NBIRTH/NDATA): best effort, never queued in the outbox."""
+        if not self.connected.is_set():
+            return False
+        return self.c.publish(topic, payload, qos=qos, retain=retain).rc == mqtt.MQTT_ERR_SUCCESS
 
     def _on_message(self, c, userdata, msg) -> None:
+        if msg.topic == down_topic(self.farm):
+            try:
+                m = decode(msg.payload)
+            except ProtocolError as exc:
+                self.rejected_down += 1
+                log.warning("edge %s: rejected cloud payload: %s", self.farm, exc)
+                return
+            if not isinstance(m, DOWN_KINDS) or m.farm != self.farm:
+                self.rejected_down += 1
+                log.warning("edge %s: ignored %s on its down topic (kind or farm)", self.farm, type(m).__name__)
+                return
+            self.inbox.append(m)
+            return
         try:
             ack = decode(msg.payload)
         except ProtocolError as exc:
@@ -89,12 +136,13 @@ class EdgeMqtt:
             self.outbox.on_ack(ack)
             self.acks += 1
 
-    def flush(self, max_records: int = 500) -> int:
-        """Publish up to ``max_records`` pending records (oldest, most important first)."""
-        if not self.connected.is_set():
+    def flush(self, max_records: int = 500, max_priority: int = 9) -> int:
+        """Publish up to ``max_records`` pending records of priority <= ``max_priority``
+        (oldest, most important first)."""
+        if not self.connected.is_set() or max_records <= 0:
             return 0
         with self._lock:
-            recs = self.outbox.pending(limit=max_records)
+            recs = self.outbox.pending(limit=max_records, max_priority=max_priority)
         n = 0
         for r in recs:
             info = self.c.publish(up_topic(self.farm), r.frame, qos=1)
@@ -160,6 +208,10 @@ class CloudMqtt:
                 log.exception("cloud: store failed for %s#%s", m.stream, m.seq)
         if touched:
             c.publish(ack_topic(farm), encode(self.store.ack_for(farm)), qos=1)
+
+    def send(self, msg: SetpointPlan | HardSyncRequest | ParameterUpdate) -> None:
+        """A plan, hard-sync request or parameter update to one farm's edge (QoS 1)."""
+        self.c.publish(down_topic(msg.farm), encode(msg), qos=1)
 
     def close(self) -> None:
         self.c.loop_stop()
