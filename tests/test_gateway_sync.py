@@ -5,6 +5,7 @@ hard-sync request is answered with a snapshot."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import sqlite3
 import threading
@@ -86,7 +87,7 @@ def test_gateway_overrides_hard_sync_and_sparkplug(tmp_path):
         assert kinds[0] == "NBIRTH" and live[0][1] == 0
         seqs = [s for k, s, _ in live if k == "NDATA"]
         assert len(seqs) >= 100  # one per simulated minute over 6 h, less loss at QoS 0 on localhost
-        assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
+        assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
     finally:
         sub.loop_stop()
         cloud.close()
