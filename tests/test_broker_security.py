@@ -96,3 +96,29 @@ def test_farm_a_cannot_publish_to_farm_b(broker):
     assert all(topic != "flocktwin/farm-b/up" for topic, _ in got)
     a.loop_stop()
     cloud.loop_stop()
+
+
+def test_farm_a_cannot_forge_farm_b_live_data_or_read_its_commands(broker):
+    scada_got: list = []
+    scada, ok_s = _client(broker, "cloud", scada_got)
+    assert ok_s.wait(5)
+    scada.subscribe("spBv1.0/flocktwin/#", qos=0)
+    a_got: list = []
+    a, ok_a = _client(broker, "farm-a", a_got)
+    assert ok_a.wait(5)
+    a.subscribe([("flocktwin/farm-b/down", 1), ("flocktwin/farm-a/down", 1)])
+    time.sleep(0.3)
+    a.publish("spBv1.0/flocktwin/NDATA/farm-b", b"forged", qos=1).wait_for_publish(5)
+    a.publish("spBv1.0/flocktwin/NDATA/farm-a", b"mine", qos=1).wait_for_publish(5)
+    scada.publish("flocktwin/farm-b/down", b"for-b", qos=1).wait_for_publish(5)
+    scada.publish("flocktwin/farm-a/down", b"for-a", qos=1).wait_for_publish(5)
+    t0 = time.monotonic()
+    while (not scada_got or not a_got) and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert ("spBv1.0/flocktwin/NDATA/farm-a", b"mine") in scada_got
+    assert all(t != "spBv1.0/flocktwin/NDATA/farm-b" for t, _ in scada_got)
+    assert ("flocktwin/farm-a/down", b"for-a") in a_got
+    assert all(t != "flocktwin/farm-b/down" for t, _ in a_got)
+    a.loop_stop()
+    scada.loop_stop()

@@ -76,6 +76,12 @@ class MpcConfig(_Strict):
         description="Tunnel fans and pads are allowed only when outdoor air is at most this far below the target,"
         " or the house is above its band: cold tunnel air chills the pad end. [K]",
     )
+    transitional_tunnel_max: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated. [-]",
+    )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
     welfare_strategy: Literal["hard_then_soft", "exact_penalty"] = Field(

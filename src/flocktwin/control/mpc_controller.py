@@ -237,9 +237,12 @@ class MPCController(Controller):
         tgt = standards.target_temperature(t_s / 86400.0)
         hot = x0[T.X_TA] > welfare_band(self.ctx.welfare, t_s / 86400.0)[1]
         if not hot and float(np.mean(W[:, T.W_TOUT])) < tgt - m.tunnel_outdoor_margin_k:
-            # minimum-ventilation mode: ramp the tunnel down within the rate limit, pads off
+            # minimum-ventilation mode: ramp the tunnel down within the rate limit, pads off;
+            # transitional ventilation: once the side-wall fans are saturated, a few tunnel
+            # fans may run (NH3 and moisture removal in cold weather late in the flock)
+            cap = m.transitional_tunnel_max if self.u_prev[Q_SW] >= 0.95 * self.u_hi[Q_SW] else 0.0
             ramp = self.u_prev[Q_TU] - m.max_rate_per_step[Q_TU] * (np.arange(N) + 1.0)
-            u_hi[:, Q_TU] = np.maximum(ramp, 0.0)
+            u_hi[:, Q_TU] = np.maximum(ramp, cap)
             u_hi[:, Q_PAD] = np.maximum(self.u_prev[Q_PAD] - m.max_rate_per_step[Q_PAD] * (np.arange(N) + 1.0), 0.0)
         d = StageData(
             Ad=Ad,
