@@ -77,10 +77,12 @@ class MpcConfig(_Strict):
         " or the house is above its band: cold tunnel air chills the pad end. [K]",
     )
     transitional_tunnel_max: float = Field(
-        0.3,
+        0.0,
         ge=0,
         le=1,
-        description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated. [-]",
+        description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated."
+        " Off by default: measured at 0.3 (January, seeds 1-2) NH3 > 20 ppm fell 127 -> 51 h and 100 -> 67 h but"
+        " time in TNZ fell 97.4 -> 86.0 % and 94.3 -> 88.9 % (cold air at the pad end). [-]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
