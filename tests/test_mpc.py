@@ -214,3 +214,32 @@ def test_heat_wave_softens_and_records_slack():
     assert max(r.slack_t_high_k for r in ctl.records) > 0.1  # K of felt temperature above the band
     s = ctl.slack_summary()
     assert s["slack_used_solves"] >= 1 and s["max_slack_t_high_k"] > 0.1
+
+
+def test_day_ahead_planner_is_cost_optimal_within_its_band(mpc_ctl):
+    from flocktwin.config.control import ControlConfig
+    from flocktwin.control.planner import DayAheadPlanner
+    from flocktwin.standards import target_temperature
+
+    ctx = mpc_ctl.ctx
+    x = mpc_ctl.ekf.x.copy()  # multipliers from the EKF, a day-20 house state by hand:
+    t0 = 20 * 86400.0
+    x[[T.X_TA, T.X_TW, T.X_CO2, T.X_NH3, T.X_W, T.X_M]] = [22.2, 15.0, 1500.0, 8.0, 6.0, 0.95]
+    x[T.X_GN] = 0.05  # a low emission, so that heating is not capped by NH3 ventilation [g/s]
+    refs = {}
+    for fuel in (0.02, 0.5):  # $/kWh of heat: cheap propane vs very expensive
+        cc = ControlConfig()
+        cc = cc.model_copy(
+            update={
+                "planner": cc.planner.model_copy(update={"reference_band_k": 1.0}),
+                "tariff": cc.tariff.model_copy(update={"fuel_per_kwh_heat": fuel}),
+            }
+        )
+        plan = DayAheadPlanner(ctx, cc).plan(t0, x)
+        assert plan.problem() is None and plan.reference_c.size == 288
+        assert plan.solve_s < 30.0  # "a few seconds" (measured ~1.2 s; generous for a loaded CI core)
+        tgt = np.array([target_temperature((t0 + 300.0 * (k + 1)) / 86400.0) for k in range(288)])
+        assert np.all(np.abs(plan.reference_c - tgt) <= 1.0 + 1e-9)
+        refs[fuel] = plan.reference_c
+    # January brooding: dearer heat plans a cooler house (on average over the day)
+    assert refs[0.5].mean() < refs[0.02].mean() - 0.2

@@ -98,17 +98,16 @@ class MpcConfig(_Strict):
 class PlannerConfig(_Strict):
     """Cloud day-ahead planner."""
 
-    dt_s: float = Field(3600.0, ge=600, le=7200, description="Planning step. [s]")
     horizon_h: float = Field(24.0, ge=6, le=72, description="Planning horizon. [h]")
     reference_band_k: float = Field(
         0.0,
         ge=0,
         le=3,
-        description="The plan may move the reference at most this far from the Ross target. 0 = comfort first"
-        " (measured: ±0.5 K saved 13 % energy in winter and cost 5.5 points of TNZ, see docs/mpc.md). [K]",
+        description="The plan may move the reference at most this far from the Ross target. 0 = comfort first:"
+        " the bird-level felt temperature runs below the twin's house mean, so a lower reference costs TNZ"
+        " (see docs/mpc.md). [K]",
     )
     q_temp: float = Field(0.02, ge=0, le=1e3, description="Comfort weight of the planner. [$/K² per step]")
-    forecast_error_c: float = Field(1.5, ge=0, le=10, description="Day-ahead forecast error (1 σ) of T_out. [K]")
 
 
 class ControlConfig(_Strict):

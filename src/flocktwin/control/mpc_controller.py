@@ -79,6 +79,7 @@ class MPCController(Controller):
         self.clamp_events: list[str] = []
         self.plan: Plan | None = None
         self.plan_rejections: list[str] = []
+        self.forecast_issued_s: float | None = None  # planner: hold one forecast issue time
 
     # -- setup
     def reset(self, context: ControllerContext) -> None:
@@ -163,7 +164,8 @@ class MPCController(Controller):
     def _disturbances(self, t_s: float, times: np.ndarray) -> np.ndarray:
         W = np.tile(self.w_last, (times.size, 1))
         if self.weather is not None:
-            fc = self.weather.forecast(t_s, times)
+            issued = t_s if self.forecast_issued_s is None else self.forecast_issued_s
+            fc = self.weather.forecast(issued, times)
             W[:, T.W_TOUT] = fc[:, 0]
             W[:, T.W_WOUT] = humidity_ratio_g_kg(fc[:, 0], fc[:, 1], self.obs.p_pa)
             W[:, T.W_TWB] = wet_bulb_stull(fc[:, 0], fc[:, 1])
@@ -177,15 +179,19 @@ class MPCController(Controller):
             return self.plan.reference_at(t_s), True
         return standards.target_temperature(t_s / 86400.0), False
 
-    def stage_data(self, t_s: float, x0: np.ndarray) -> tuple[StageData, np.ndarray, bool]:
+    def stage_data(self, t_s: float, x0: np.ndarray, shift: bool = True) -> tuple[StageData, np.ndarray, bool]:
+        """The QP data for a step at t_s from state x0, linearised along the previous
+        solution shifted by one step (``shift``) or as it stands (SQP-style re-linearisation)."""
         N, dt, m = self.N, self.dt, self.config.mpc
         t_mid = t_s + dt * (np.arange(N) + 0.5)
         t_end = t_s + dt * (np.arange(N) + 1.0)
         W = self._disturbances(t_s, t_mid)
         if self.U_seq is None:
             Ubar = np.tile(self.u_prev, (N, 1))
-        else:
+        elif shift:
             Ubar = np.vstack([self.U_seq[1:], self.U_seq[-1:]])
+        else:
+            Ubar = self.U_seq.copy()
         Ubar = np.clip(Ubar, self.u_lo, self.u_hi)
         Xn = nominal_path(x0, Ubar, W, self.p, dt, m.substeps, self.heater_kw)
         Ad = np.zeros((N, NXR, NXR))

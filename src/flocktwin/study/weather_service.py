@@ -9,6 +9,7 @@ controller never sees the house's state through it.
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import lfilter
 
 from flocktwin.testbed.weather import GHI, RH_OUT, T_OUT, Weather
 
@@ -36,10 +37,8 @@ class TestbedWeatherService:
         lead_h = np.maximum(t_s - issued_s, 0.0) / 3600.0
         sd = np.minimum(0.3 + 0.25 * lead_h, self.day_ahead_sd_c)
         # one smooth error path per issue: AR(1) in lead time
-        e = np.zeros(t_s.size)
         z = self._rng.normal(0.0, 1.0, t_s.size)
-        for k in range(t_s.size):
-            e[k] = (0.9 * e[k - 1] if k else 0.0) + np.sqrt(1 - 0.81) * z[k]
+        e = lfilter([np.sqrt(1 - 0.81)], [1.0, -0.9], z)  # e[k] = 0.9 e[k-1] + sqrt(0.19) z[k]
         out = np.empty((t_s.size, 3))
         out[:, 0] = self._w.at(t_s, T_OUT) + sd * e
         out[:, 1] = np.clip(self._w.at(t_s, RH_OUT) * (1.0 + 0.05 * self._rng.normal()), 5.0, 100.0)

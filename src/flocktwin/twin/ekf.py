@@ -74,20 +74,27 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K):
 
 
 @njit(cache=True)
-def _propagate_cov(P, A, Qd, dt, T1, n):
-    """P <- F P F' + Q with F = I + A dt, without forming F: P + dt (AP + PA') + dt² A P A'."""
+def _propagate_cov(P, A, Qd, dt, T1, T2, n):
+    """P <- F P F' + Q with F = I + A dt, without forming F: P + dt (AP + PA') + dt² A P A'.
+
+    A is sparse (about 30 of 121 entries), so both products loop over its nonzeros only."""
+    T1[:, :] = 0.0
+    T2[:, :] = 0.0
     for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += A[i, k] * P[k, j]
-            T1[i, j] = acc  # A P
+        for k in range(n):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    T1[i, j] += a * P[k, j]  # A P
+    for j in range(n):
+        for k in range(n):
+            a = A[j, k]
+            if a != 0.0:
+                for i in range(n):
+                    T2[i, j] += T1[i, k] * a  # (A P) A'
     for i in range(n):
         for j in range(i, n):
-            acc = 0.0
-            for k in range(n):
-                acc += T1[i, k] * A[j, k]  # (A P A')_ij
-            v = P[i, j] + dt * (T1[i, j] + T1[j, i]) + dt * dt * acc + Qd[i, j]
+            v = P[i, j] + dt * (T1[i, j] + T1[j, i]) + dt * dt * T2[i, j] + Qd[i, j]
             P[i, j] = v
             P[j, i] = v
 
@@ -161,6 +168,7 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
     n = x.shape[0]
     A = np.zeros((n, n))
     T1 = np.zeros((n, n))
+    T2 = np.zeros((n, n))
     PH = np.zeros(n)
     K = np.zeros(n)
     Hrow = np.zeros(n)
@@ -171,7 +179,7 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
         fx = f(0.0, x, U[k], W[k], p)
         for i in range(n):
             x[i] += dt * fx[i]
-        _propagate_cov(P, A, Qd, dt, T1, n)
+        _propagate_cov(P, A, Qd, dt, T1, T2, n)
         hx = h(x, p)
         H = h_jacobian(x, p)
         yrow = Y[k]
