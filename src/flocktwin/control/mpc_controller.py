@@ -79,6 +79,7 @@ class MPCController(Controller):
         self.clamp_events: list[str] = []
         self.plan: Plan | None = None
         self.plan_rejections: list[str] = []
+        self.plans_received: list[Plan] = []
         self.forecast_issued_s: float | None = None  # planner: hold one forecast issue time
 
     # -- setup
@@ -152,6 +153,7 @@ class MPCController(Controller):
             log.warning("plan refused: %s", reason)
             return False
         self.plan = plan
+        self.plans_received.append(plan)
         return True
 
     def twin_snapshot(self) -> np.ndarray:
@@ -352,4 +354,7 @@ class MPCController(Controller):
             "solve_ms_median": float(np.median([r.solve_ms for r in self.records])) if n else 0.0,
             "solve_ms_p99": float(np.percentile([r.solve_ms for r in self.records], 99)) if n else 0.0,
             "unsolved": float(sum(1 for r in self.records if "solved" not in r.status)),
+            "plans_received": float(len(self.plans_received)),
+            "plan_solve_s_max": max((p.solve_s for p in self.plans_received), default=0.0),
+            "plan_cost_usd_mean": float(np.mean([p.cost for p in self.plans_received])) if self.plans_received else 0.0,
         }
