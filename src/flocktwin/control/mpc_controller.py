@@ -132,6 +132,8 @@ class MPCController(Controller):
         self.records = []
         self.clamp_events = []
         self.plan = None
+        self.plans_received = []
+        self.plan_rejections = []
         self.last_solution: MpcSolution | None = None
 
     # -- estimation at the sensor rate
