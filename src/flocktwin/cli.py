@@ -351,12 +351,19 @@ def cloud(
     username: Annotated[str | None, typer.Option(help="Broker username.")] = None,
     password: Annotated[str | None, typer.Option(help="Broker password.", envvar="FLOCKTWIN_MQTT_PASSWORD")] = None,
     embedded_broker: Annotated[bool, typer.Option(help="Start an in-process MQTT broker (amqtt) at --broker.")] = False,
+    design: Annotated[str, typer.Option(help="Preset of the farms' house design (the cloud twin's blueprint).")] = (
+        "default"
+    ),
 ) -> None:
-    """The cloud ingester: stores every farm's records exactly once and acknowledges them."""
+    """The cloud ingester: stores every farm's records exactly once, acknowledges them, and
+    keeps a soft-synced cloud twin per farm from the hourly snapshots and statistics."""
     import time
 
     from flocktwin.cloud.store import CloudStore
+    from flocktwin.cloud.twin_sync import CloudTwinSync
     from flocktwin.edge.mqtt import CloudMqtt
+
+    sync = CloudTwinSync(_config(design, None, {}))
 
     host, port = _hostport(broker)
     emb = None
@@ -364,7 +371,9 @@ def cloud(
         from flocktwin.cloud.broker import EmbeddedBroker
 
         emb = EmbeddedBroker(port, host)
-    c = CloudMqtt(lambda: CloudStore(store), host=host, port=port, username=username, password=password)
+    c = CloudMqtt(
+        lambda: CloudStore(store), host=host, port=port, username=username, password=password, on_record=sync.on_message
+    )
     t0 = time.monotonic()
     try:
         while duration <= 0 or time.monotonic() - t0 < duration:
@@ -376,6 +385,12 @@ def cloud(
         if emb is not None:
             emb.kill()
     console.print(f"cloud: {c.ingested} records stored, {c.rejected} payloads rejected")
+    for farm in sorted(sync.farms):
+        se = sync.summary(farm)
+        if se:
+            console.print(
+                f"soft sync {farm}: " + ", ".join(f"{k} {v['mean_pct']:.2f} % (n={v['n']})" for k, v in se.items())
+            )
 
 
 @app.command()

@@ -50,6 +50,7 @@ from flocktwin.edge.protocol import Event, HardSyncRequest, Kind, ParameterUpdat
 from flocktwin.edge.records import hour_records
 from flocktwin.edge.sparkplug import SparkplugNode
 from flocktwin.testbed.house import make_house
+from flocktwin.twin.layout import STATE_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,20 @@ class GatewayLimits:
     loss: float = 0.1
 
 
+def _edge_prediction(ctl: object, spec: object, x_prev: np.ndarray, values: np.ndarray) -> dict[str, float]:
+    """The edge twin's 1-h-ahead prediction from last hour's snapshot with the hour's 1-min
+    inputs (what the cloud, with only hourly means, tries to reproduce). [state units]"""
+    from flocktwin.twin.model import simulate
+
+    names = [s.name for s in spec.measurements]  # type: ignore[attr-defined]
+    n = values.shape[0] // 60 * 60
+    U, W, _ = ctl.obs.arrays(names, values[:n], np.zeros(n))  # type: ignore[attr-defined]
+    Um = U.reshape(-1, 60, U.shape[1]).mean(axis=1)
+    Wm = W.reshape(-1, 60, W.shape[1]).mean(axis=1)
+    x = simulate(x_prev, np.ascontiguousarray(Um), np.ascontiguousarray(Wm), ctl.p, 60.0)[-1]  # type: ignore[attr-defined]
+    return {f"pred_{STATE_NAMES[i]}": float(x[i]) for i in range(5)}
+
+
 def run_gateway(
     cfg: HouseConfig,
     farm: str,
@@ -131,6 +146,7 @@ def run_gateway(
     will = node.connect(int(time.time() * 1000))
     link = EdgeMqtt(ob, farm, host=host, port=port, username=username, password=password, will=will, on_connected=birth)
     state: dict = {}
+    twin_prev: np.ndarray | None = None
     override: _Override | None = None
     sent_today = 0.0
     day = 0
@@ -227,7 +243,7 @@ def run_gateway(
 
     try:
         for _ in range(int(hours)):
-            rows, ts = [], []
+            rows, ts, full = [], [], []
             for _ in range(int(3600 / interval)):
                 while link.inbox:
                     handle(link.inbox.popleft())
@@ -245,6 +261,7 @@ def run_gateway(
                 if observe is not None:
                     observe(y)
                 rows.append(y.values[:, idx])
+                full.append(y.values)
                 ts.append(y.t)
                 latest = {n: float(y.values[-1, i]) for n, i in zip(names, idx, strict=True)}
                 if house.t >= next_live:
@@ -259,6 +276,25 @@ def run_gateway(
             for stream, prio, kind, build in hour_records(farm, names, t, np.vstack(rows), epoch, state):
                 ob.put(stream, prio, int(kind), time.time(), lambda s, b=build: encode(b(s)))
                 st.records += 1
+            if getattr(ctl, "ekf", None) is not None:  # soft sync: the edge twin's state, hourly
+                x_now = ctl.twin_snapshot()  # type: ignore[attr-defined]
+                diag = {}
+                if twin_prev is not None:
+                    diag = _edge_prediction(ctl, house.spec, twin_prev, np.vstack(full))
+                xs = {n: float(v) for n, v in zip(STATE_NAMES, x_now, strict=True)}
+                xs["age_days"] = house.t / 86400.0
+                th = epoch + float(t[-1])
+                ob.put(
+                    "twin",
+                    6,
+                    int(Kind.SNAPSHOT),
+                    time.time(),
+                    lambda s, xs=xs, th=th, dg=diag: encode(
+                        Snapshot(farm=farm, stream="twin", seq=s, t=th, state=xs, diagnostics=dg)
+                    ),
+                )
+                st.records += 1
+                twin_prev = x_now
             st.hours += 1
             if int(house.t // 86400) != day:
                 day, sent_today = int(house.t // 86400), 0.0

@@ -168,8 +168,10 @@ class CloudMqtt:
         password: str | None = None,
         client_id: str = "flocktwin-cloud",
         farms: str = "+",
+        on_record: Callable[[object], None] | None = None,
     ) -> None:
         self._factory = store_factory
+        self._on_record = on_record  # e.g. the soft-sync cloud twin; sees each new record once
         self._store = None
         self.rejected = 0
         self.ingested = 0
@@ -203,6 +205,11 @@ class CloudMqtt:
             try:
                 if self.store.ingest(m):
                     self.ingested += 1
+                    if self._on_record is not None:
+                        try:
+                            self._on_record(m)
+                        except Exception:  # analytics must never stop ingestion
+                            log.exception("cloud: record hook failed for %s#%s", m.stream, m.seq)
                 touched = True
             except Exception:  # a store failure must not kill the ingester; the edge resends
                 log.exception("cloud: store failed for %s#%s", m.stream, m.seq)
