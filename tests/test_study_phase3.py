@@ -25,6 +25,11 @@ def test_quick_study_writes_plausible_kpis(tmp_path):
     assert res.exit_code == 0, res.output
     st = json.loads((tmp_path / "study.json").read_text())
     assert missing_kpis(st) == []
+    # the phase-2 row rides along: the bandwidth scenarios with their keys, nothing lost edge-first
+    bw = st["bandwidth"]["scenarios"]
+    assert bw["edge_first"]["records_lost"] == 0 and bw["edge_first"]["duplicates"] == 0
+    assert bw["edge_first"]["mb_per_day"] < 18.0 < bw["naive_streaming"]["mb_per_day"]
+    assert (tmp_path / "bandwidth.json").is_file()
     assert (tmp_path / "report.md").is_file() and (tmp_path / "kpis.png").stat().st_size > 10_000
     for ctl in ("rbc", "curve", "mpc"):
         for season in ("winter", "summer"):

@@ -226,7 +226,7 @@ def study(
         shadow(out=out, preset=preset, config=None, calib_hours=1000.0, test_hours=500.0, seed=seed, quick=quick)
         return
     if phase == 3:
-        _study_phase3(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else seeds, workers)
+        _study_phase3(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else seeds, workers, quick)
         return
     if phase != 2:
         console.print("[red]error:[/red] --phase must be 1, 2 or 3")
@@ -263,7 +263,8 @@ def study(
     console.print(f"wrote {out / 'bandwidth.json'}")
 
 
-def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: int) -> None:
+def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: int, quick: bool) -> None:
+    from flocktwin.study.bandwidth import run_bandwidth
     from flocktwin.study.phase3 import column_names, run_phase3, table_rows, write_report
 
     cfg = _config(preset, None, {})
@@ -280,6 +281,14 @@ def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: in
         st = run_phase3(
             cfg, seeds=seeds, days=days, out=out, workers=workers, progress=lambda f: prog.update(task, completed=f)
         )
+        bw_days, outage = (1.0, 6.0) if quick else (7.0, 24.0)
+        task2 = prog.add_task(f"phase 2 row: bandwidth over {bw_days:g} d", total=1.0)
+        bw = run_bandwidth(
+            cfg, days=bw_days, seed=1, outage_h=outage, progress=lambda f: prog.update(task2, completed=f)
+        )
+    st["bandwidth"] = bw
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bandwidth.json").write_text(json.dumps(bw, indent=2))
     paths = write_report(st, out)
     t = Table(title=f"Phase 3: {days:g}-day closed loop, mean ± SD over {n_seeds} seed(s) (truth-side KPIs)")
     t.add_column("KPI")
@@ -296,8 +305,14 @@ def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: in
                 f" {m['slack_used_solves']:.0f}, solve median {m['solve_ms_median']:.2f} ms,"
                 f" p99 {m['solve_ms_p99']:.2f} ms"
             )
+    sc = bw["scenarios"]
+    console.print(
+        f"bandwidth (phase 2, {bw_days:g} d): naive streaming {sc['naive_streaming']['mb_per_day']:,.0f} MB/day ->"
+        f" edge-first {sc['edge_first']['mb_per_day']:,.2f} MB/day, {sc['edge_first']['records_lost']} lost;"
+        " reference design 5,400 -> 180 MB/day"
+    )
     console.print("reference design Table II: TNZ 82 -> 96 %, NH3 > 20 ppm 48 -> 5 h, energy 4,200 -> 3,570 kWh")
-    console.print(f"wrote {paths['study']}, {paths['report']}, {paths['plot']}")
+    console.print(f"wrote {paths['study']}, {paths['report']}, {paths['plot']}, {out / 'bandwidth.json'}")
 
 
 def _hostport(broker: str) -> tuple[str, int]:

@@ -236,7 +236,22 @@ def report_markdown(study: dict[str, object]) -> str:
     ]
     for label, cells in table_rows(study):
         lines.append(f"| {label.strip()} | " + " | ".join(cells) + " |")
-    lines += ["", f"Energy: {m['energy_note']}.", "", "## MPC solver and welfare slack (mean over seeds)", ""]  # type: ignore[index]
+    lines += ["", f"Energy: {m['energy_note']}.", ""]  # type: ignore[index]
+    bw = study.get("bandwidth")
+    if isinstance(bw, dict):
+        lines += [
+            "## Bandwidth (phase 2 row)",
+            "",
+            "| scenario | MB/day | records sent | lost | duplicates | control continuity % |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, sc in bw["scenarios"].items():
+            lines.append(
+                f"| {name} | {sc['mb_per_day']:,.2f} | {sc['records_sent']:,} | {sc['records_lost']:,} |"
+                f" {sc['duplicates']:,} | {sc['control_continuity_pct']:.0f} |"
+            )
+        lines += ["", "Reference design: 5,400 -> 180 MB/day. Our goal: <= 18 MB/day, every record delivered.", ""]
+    lines += ["## MPC solver and welfare slack (mean over seeds)", ""]
     for s, e in study.get("mpc", {}).items():  # type: ignore[union-attr]
         if "mpc" in e:
             lines.append(f"- {s}: " + ", ".join(f"{k} {v:.3g}" for k, v in e["mpc"].items()))
