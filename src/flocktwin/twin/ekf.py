@@ -22,7 +22,7 @@ from numba import njit
 
 from flocktwin import _jit  # noqa: F401
 from flocktwin.twin.layout import NX, NYG, X_GN, X_MET, X_UA, X_VE
-from flocktwin.twin.model import f, h, h_jacobian, jacobian_x
+from flocktwin.twin.model import f_into, h_into, h_jacobian_into, jacobian_x
 
 
 # ----------------------------------------------------------------------------- pure functions
@@ -54,10 +54,13 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K):
     """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K'."""
     n = x.shape[0]
     s = r
+    # output rows have one or two nonzeros: skip the zero columns
     for i in range(n):
         acc = 0.0
         for j in range(n):
-            acc += P[i, j] * Hrow[j]
+            hj = Hrow[j]
+            if hj != 0.0:
+                acc += P[i, j] * hj
         PH[i] = acc
     for i in range(n):
         s += Hrow[i] * PH[i]
@@ -169,6 +172,9 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
     A = np.zeros((n, n))
     T1 = np.zeros((n, n))
     T2 = np.zeros((n, n))
+    fx = np.zeros(n)
+    hx = np.zeros(NYG)
+    H = np.zeros((NYG, n))
     PH = np.zeros(n)
     K = np.zeros(n)
     Hrow = np.zeros(n)
@@ -176,12 +182,12 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
     rows = 0
     for k in range(N):
         jacobian_x(x, U[k], W[k], p, A)
-        fx = f(0.0, x, U[k], W[k], p)
+        f_into(0.0, x, U[k], W[k], p, fx)
         for i in range(n):
             x[i] += dt * fx[i]
         _propagate_cov(P, A, Qd, dt, T1, T2, n)
-        hx = h(x, p)
-        H = h_jacobian(x, p)
+        h_into(x, p, hx)
+        h_jacobian_into(x, p, H)
         yrow = Y[k]
         for g in range(NYG):
             cnt[g] = 0
@@ -191,10 +197,10 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
         for g in range(NYG):
             s = R[g]
             for i in range(n):
-                acc = 0.0
-                for j in range(n):
-                    acc += P[i, j] * H[g, j]
-                s += H[g, i] * acc
+                hi = H[g, i]
+                if hi != 0.0:
+                    for j in range(n):
+                        s += hi * P[i, j] * H[g, j]
             lim = gate * np.sqrt(R[g])
             other = -1
             if cnt[g] == 2:
@@ -249,8 +255,8 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
             s = _scalar_update(x, P, nu_m, Hrow, r, PH, K)
             stats[g, 0] += nu_m * nu_m / s
             stats[g, 1] += 1.0
-            hx = h(x, p)  # later groups see the updated state
-            H = h_jacobian(x, p)
+            h_into(x, p, hx)  # later groups see the updated state
+            h_jacobian_into(x, p, H)
         # keep the augmented multipliers physical (projection onto their bounds)
         x[X_MET] = min(max(x[X_MET], 0.3), 3.0)
         x[X_UA] = min(max(x[X_UA], 0.2), 5.0)

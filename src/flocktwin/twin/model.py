@@ -127,6 +127,14 @@ def flows(x, u, p):
 def f(t, x, u, w, p):
     """Time derivative of the twin state. Units per state: see ``layout.STATE_UNITS`` per s."""
     dx = np.zeros(NX)
+    f_into(t, x, u, w, p, dx)
+    return dx
+
+
+@njit(cache=True)
+def f_into(t, x, u, w, p, dx):
+    """:func:`f` written into ``dx`` (no allocation; the 1-Hz EKF calls it 3.6 million times)."""
+    dx[:] = 0.0
     qv, qtu = flows(x, u, p)
     nb, hpa, sens, tot, _, _ = _bio(x, w, p)
     th = x[X_MET]
@@ -146,7 +154,6 @@ def f(t, x, u, w, p):
     latent_g = p[P_LAT] * th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0
     dx[X_W] = (qv * (w[W_WOUT] - x[X_W]) + qtu * pad * dwb * CP_OVER_HFG_G + latent_g / p[P_RHO]) / V
     dx[X_M] = _growth(w[W_AGE], p)
-    return dx
 
 
 @njit(cache=True)
@@ -250,18 +257,31 @@ def saturation_pressure(t_c):
 def h(x, p):
     """Model output per measurement group: (T [°C], RH [%], CO2 [ppm], NH3 [ppm])."""
     y = np.zeros(NYG)
+    h_into(x, p, y)
+    return y
+
+
+@njit(cache=True)
+def h_into(x, p, y):
+    """:func:`h` written into ``y``."""
     pw = p[P_PATM] * x[X_W] / (621.945 + x[X_W])
     y[Y_T] = x[X_TA]
     y[Y_RH] = 100.0 * pw / saturation_pressure(x[X_TA])
     y[Y_CO2] = x[X_CO2]
     y[Y_NH3] = x[X_NH3]
-    return y
 
 
 @njit(cache=True)
 def h_jacobian(x, p):
     """H = dh/dx, shape (4, NX)."""
     H = np.zeros((NYG, NX))
+    h_jacobian_into(x, p, H)
+    return H
+
+
+@njit(cache=True)
+def h_jacobian_into(x, p, H):
+    """:func:`h_jacobian` written into ``H`` (only the structural entries are set)."""
     t = x[X_TA]
     ps = saturation_pressure(t)
     pw = p[P_PATM] * x[X_W] / (621.945 + x[X_W])
@@ -271,7 +291,6 @@ def h_jacobian(x, p):
     H[Y_RH, X_W] = 100.0 / ps * p[P_PATM] * 621.945 / (621.945 + x[X_W]) ** 2
     H[Y_CO2, X_CO2] = 1.0
     H[Y_NH3, X_NH3] = 1.0
-    return H
 
 
 @njit(cache=True)
