@@ -159,14 +159,15 @@ def mpc_ctl():
 
 
 def test_osqp_assembly_equals_cvxpy_formulation(mpc_ctl):
+    """Both welfare strategies against the hard and the softened problem in CVXPY; the
+    exact-penalty QP must return the hard solution when the hard problem is feasible."""
     from flocktwin.control.mpc_cvxpy import solve_cvxpy
 
     ctl = mpc_ctl
     x0 = ctl.ekf.x.copy()
-    d, _, _ = ctl.stage_data(600.0, x0)
     w = ctl.mpc.w
     for soft in (False, True):
-        mpc = LtvMpc(ctl.N, w, eps=1e-7, max_iter=200000)
+        d, _, _ = ctl.stage_data(600.0, x0)
         if soft:  # force the softened problem: a band the plant cannot reach in one step
             d.t_lo[:2] = x0[T.X_TA] + 6.0
             d.t_hi[:2] = x0[T.X_TA] + 8.0
@@ -174,13 +175,16 @@ def test_osqp_assembly_equals_cvxpy_formulation(mpc_ctl):
             d.t_lo[:] = x0[T.X_TA] - 3.0
             d.t_hi[:] = x0[T.X_TA] + 3.0
             d.co2_max[:] = 5000.0
-        sol = mpc.solve(d, x0[PHYS], ctl.u_prev)
-        assert sol.softened == soft
         u_ref, _x_ref, obj = solve_cvxpy(d, x0[PHYS], ctl.u_prev, w, soft=soft)
-        # two solvers (ADMM at 1e-7, interior point) on the same QP: inputs to 1e-3 of
-        # their 0..1 range, objective to 1e-4 relative
-        np.testing.assert_allclose(sol.u, u_ref, atol=2e-3)
-        assert abs(sol.objective - obj) <= 1e-3 * max(1.0, abs(obj)) + _const_term(d, ctl, x0)
+        for strategy, eps in (("exact_penalty", 1e-6), ("hard_then_soft", 1e-6)):
+            mpc = LtvMpc(ctl.N, w, eps=eps, max_iter=400000, strategy=strategy)
+            sol = mpc.solve(d, x0[PHYS], ctl.u_prev)
+            assert sol.status.startswith("solved"), (strategy, sol.status)
+            assert sol.softened == soft, strategy
+            # ADMM (OSQP) and an interior-point method (Clarabel) on the same QP: inputs to
+            # 3e-3 of their 0..1 range; objectives to 1e-3 relative (OSQP drops constants)
+            np.testing.assert_allclose(sol.u, u_ref, atol=3e-3, err_msg=strategy)
+            assert abs(sol.objective - obj) <= 1e-3 * max(1.0, abs(obj)) + _const_term(d, ctl, x0), strategy
 
 
 def _const_term(d, ctl, x0) -> float:

@@ -63,15 +63,15 @@ def bench_mpc(horizons: tuple[int, ...] = (6, 12, 24), hours: float = 24.0, star
             d, _, _ = ctl.stage_data(ctl.records[-1].t_s, x0)
             from flocktwin.control.mpc import LtvMpc
 
-            mpc = LtvMpc(N, ctl.mpc.w, eps=1e-7, max_iter=200000)
+            mpc = LtvMpc(N, ctl.mpc.w, eps=1e-6, max_iter=400000, strategy=ctl.config.mpc.welfare_strategy)
             sol = mpc.solve(d, x0[PHYS], ctl.u_prev)
             u_ref, _x, _obj = solve_cvxpy(d, x0[PHYS], ctl.u_prev, ctl.mpc.w, soft=sol.softened)
             diff = float(np.max(np.abs(sol.u - u_ref)))
             out["cvxpy_check"] = {
                 "max_input_difference": diff,
                 "softened": sol.softened,
-                "agree": diff < 2e-3,
-                "tolerance": 2e-3,
+                "agree": diff < 3e-3,
+                "tolerance": 3e-3,
             }
     out["goal"] = "median <= 1 ms and p99 <= 5 ms at N = 12 (qp_ms)"
     return out

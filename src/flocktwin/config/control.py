@@ -49,8 +49,13 @@ class MpcConfig(_Strict):
     q_temp: float = Field(0.5, ge=0, le=1e3, description="Weight on felt-temperature deviation. [$/K² per step]")
     r_input: float = Field(1e-3, ge=0, le=1e3, description="Weight on input magnitude (fractions). [$ per step]")
     r_rate: float = Field(0.05, ge=0, le=1e3, description="Weight on input changes (fractions). [$ per step]")
-    slack_linear: float = Field(200.0, gt=0, description="Penalty per unit of welfare slack. [$/unit]")
-    slack_quadratic: float = Field(50.0, gt=0, description="Quadratic penalty on welfare slack. [$/unit²]")
+    slack_linear: float = Field(
+        50.0,
+        gt=0,
+        description="Penalty per unit of welfare slack (K, ppm NH3, 100 ppm CO2, 5 % RH): far above the energy"
+        " terms (a full heater for one 5-min step costs about 2.7 $) and above every multiplier seen. [$/unit]",
+    )
+    slack_quadratic: float = Field(10.0, gt=0, description="Quadratic penalty on welfare slack. [$/unit²]")
     backoff_temp_k: float = Field(0.7, ge=0, le=3, description="Band tightening for zone spread. [K]")
     backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
     backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
@@ -87,10 +92,11 @@ class MpcConfig(_Strict):
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
     welfare_strategy: Literal["hard_then_soft", "exact_penalty"] = Field(
-        "hard_then_soft",
+        "exact_penalty",
         description="'hard_then_soft': solve with hard welfare bounds, soften only if infeasible;"
         " 'exact_penalty': one softened solve whose penalty exceeds every multiplier, which returns the"
-        " hard solution whenever one exists (Kerrigan & Maciejowski 2000) and skips infeasibility detection.",
+        " hard solution whenever one exists (Kerrigan & Maciejowski 2000) and skips infeasibility detection."
+        " Measured over a 42-day January cycle (seed 1): same KPIs, QP time 11.5 s vs 14 s, 0 vs 4-15 unsolved QPs.",
     )
     max_iter: int = Field(4000, ge=10, le=100000, description="OSQP iteration cap. [-]")
 

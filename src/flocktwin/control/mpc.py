@@ -17,9 +17,12 @@ with c_k the energy price of each actuator at stage k, and T_felt = T_air - wind
 - welfare bounds on felt temperature (both pieces of the convex chill term below, the
   linearisation above), NH3, CO2 and RH (linearised along the path).
 
-The welfare rows are solved **hard** first (slacks fixed at 0). If that QP is
-infeasible, the same QP is solved again with the slacks freed and penalised far above
-any energy term, and the slack used is recorded. Matrix values are updated in place
+Welfare rows: by default (``exact_penalty``) one QP with the slacks penalised far above
+any energy term; the penalty exceeds the multipliers, so the solution is the hard one
+whenever the hard problem is feasible and the softened one otherwise (Kerrigan &
+Maciejowski 2000). With ``hard_then_soft`` the rows are solved hard first (slacks fixed at
+0) and, if that QP is infeasible, again with the slacks freed. Either way the slack used is
+recorded. Matrix values are updated in place
 (fixed sparsity) and every solve is warm-started.
 """
 
@@ -398,6 +401,7 @@ class LtvMpc:
             P.data = _csc_data(self._pslot, pv, P.nnz)
             A.data = _csc_data(self._aslot, av, A.nnz)
             self._pnnz, self._annz = P.nnz, A.nnz
+            self._px_last = P.data.copy()
             self._solver = osqp.OSQP()
             self._solver.setup(
                 P,
@@ -415,9 +419,12 @@ class LtvMpc:
                 check_termination=25,  # measured: fewer residual checks, ~20 % less QP time
             )
         else:
-            self._solver.update(
-                Px=_csc_data(self._pslot, pv, self._pnnz), Ax=_csc_data(self._aslot, av, self._annz), q=q, l=lo, u=hi
-            )
+            px = _csc_data(self._pslot, pv, self._pnnz)
+            if np.array_equal(px, self._px_last):  # P changes only with the tunnel chill terms
+                self._solver.update(Ax=_csc_data(self._aslot, av, self._annz), q=q, l=lo, u=hi)
+            else:
+                self._solver.update(Px=px, Ax=_csc_data(self._aslot, av, self._annz), q=q, l=lo, u=hi)
+            self._px_last = px
         if self._x_ws is not None:
             self._solver.warm_start(x=self._x_ws, y=self._y_ws)
         res = self._solver.solve(raise_error=False)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -80,7 +81,7 @@ class Observer:
         self, names: Sequence[str], values: np.ndarray, ghi: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(U, W, Y) for the samples ``values`` (rows) with columns ``names``."""
-        col = {n: i for i, n in enumerate(names)}
+        col = _columns(tuple(names))
         v = values
         n = v.shape[0]
         U = np.zeros((n, T.NU))
@@ -104,8 +105,13 @@ class Observer:
         dh = self.dark_hours[np.clip(age.astype(int), 0, 70)]
         mean = ((24.0 - dh) + dh * self.dark_factor) / 24.0
         W[:, T.W_ACT] = np.where(v[:, col["lights"]] > 0.5, 1.0, self.dark_factor) / mean
-        Y = np.column_stack([v[:, col[c]] for c in self.channels])
+        Y = v[:, [col[c] for c in self.channels]]
         return U, W, Y
+
+
+@lru_cache(maxsize=16)
+def _columns(names: tuple[str, ...]) -> dict[str, int]:
+    return {n: i for i, n in enumerate(names)}
 
 
 def _ffill(a: np.ndarray, default: float) -> np.ndarray:
