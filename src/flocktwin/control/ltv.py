@@ -117,13 +117,32 @@ def ltv_stages(Xn, Uq, Wd, p, dt, heater_kw, Ad, Bd, cd, Hrh, rh0):
                 M[i, NXR + j] = b * dt
                 ci -= b * Uq[k, j]
             M[i, NXR + NUQ] = ci * dt
+        # the input/affine columns G enter the top-right block linearly (alpha phi(A dt) G), so
+        # scaling them to the size of A dt is exact and saves most of the squarings
+        na = 0.0
+        ng = 0.0
+        for i in range(NXR):
+            ra = 0.0
+            rg = 0.0
+            for j in range(NXR):
+                ra += abs(M[i, j])
+            for j in range(NXR, NXR + NUQ + 1):
+                rg += abs(M[i, j])
+            na = max(na, ra)
+            ng = max(ng, rg)
+        alpha = 1.0
+        if ng > max(na, 0.5):
+            alpha = max(na, 0.5) / ng
+            for i in range(NXR):
+                for j in range(NXR, NXR + NUQ + 1):
+                    M[i, j] *= alpha
         Phi = expm_pade(M)  # M is C-contiguous
         for i in range(NXR):
             for j in range(NXR):
                 Ad[k, i, j] = Phi[i, j]
             for j in range(NUQ):
-                Bd[k, i, j] = Phi[i, NXR + j]
-            cd[k, i] = Phi[i, NXR + NUQ]
+                Bd[k, i, j] = Phi[i, NXR + j] / alpha
+            cd[k, i] = Phi[i, NXR + NUQ] / alpha
         H = h_jacobian(Xn[k + 1], p)
         y = h(Xn[k + 1], p)
         r0 = y[Y_RH]

@@ -70,9 +70,11 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K):
     # with the optimal gain the Joseph form reduces to P - K s K' up to rounding; we keep
     # the full Joseph expression for robustness: P - K PH' - PH K' + K (h P h' + r) K'
     hph = s - r
-    for i in range(n):
-        for j in range(n):
-            P[i, j] = P[i, j] - K[i] * PH[j] - PH[i] * K[j] + K[i] * K[j] * (hph + r)
+    for i in range(n):  # P stays symmetric: compute the upper triangle, mirror it
+        for j in range(i, n):
+            v = P[i, j] - K[i] * PH[j] - PH[i] * K[j] + K[i] * K[j] * (hph + r)
+            P[i, j] = v
+            P[j, i] = v
     return s
 
 
