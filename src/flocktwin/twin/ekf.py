@@ -163,8 +163,8 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
     of rows written.
 
     Faults: in groups of four or more channels a channel is rejected when it departs from
-    the straight line through the others along the house (zone gradients are smooth,
-    sensor faults are not); of a disagreeing pair, the channel farther from the
+    a smooth profile (parabola, or line with few channels) through the others along the
+    house (zone gradients are smooth, sensor faults are not); of a disagreeing pair, the channel farther from the
     prediction is rejected; a lone channel is gated on its innovation; a flat line
     longer than FLATLINE_SAMPLES is rejected whatever its value.
     """
