@@ -56,7 +56,13 @@ class MpcConfig(_Strict):
         " terms (a full heater for one 5-min step costs about 2.7 $) and above every multiplier seen. [$/unit]",
     )
     slack_quadratic: float = Field(10.0, gt=0, description="Quadratic penalty on welfare slack. [$/unit²]")
-    backoff_temp_k: float = Field(0.7, ge=0, le=3, description="Band tightening for zone spread. [K]")
+    backoff_temp_k: float = Field(
+        1.2,
+        ge=0,
+        le=3,
+        description="Band tightening for the spread between the twin (house mean) and bird-level felt"
+        " temperature. Measured (January, seed 2): 0.7 K gave 94.0 % TNZ, 1.2 K 97.3 % for 4 % more energy. [K]",
+    )
     backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
     backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
     backoff_rh_pct: float = Field(5.0, ge=0, le=30, description="RH limit tightening. [%]")
