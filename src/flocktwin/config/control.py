@@ -57,11 +57,12 @@ class MpcConfig(_Strict):
     )
     slack_quadratic: float = Field(10.0, gt=0, description="Quadratic penalty on welfare slack. [$/unit²]")
     backoff_temp_k: float = Field(
-        1.2,
+        0.7,
         ge=0,
         le=3,
         description="Band tightening for the spread between the twin (house mean) and bird-level felt"
-        " temperature. Measured (January, seed 2): 0.7 K gave 94.0 % TNZ, 1.2 K 97.3 % for 4 % more energy. [K]",
+        " temperature. Measured over January seeds 1-3: 0.7 K gave 96.9/94.0/97.1 % TNZ; 1.2 K gave"
+        " 97.4/97.3/86.1 % (one long cold episode in seed 3), so 0.7 K stays. [K]",
     )
     backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
     backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
