@@ -80,3 +80,14 @@ def test_mpc_never_commands_outside_limits_whatever_plan_or_config():
         y = house.advance(u, 300.0)
         ctl.observe(y)
     assert house.clip_count == 0
+
+
+def test_control_file_is_validated_and_only_for_the_mpc(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mpc]\nhorizn = 12\n")
+    r = CliRunner().invoke(app, ["simulate", "--controller", "mpc", "--days", "0.01", "--control", str(bad)])
+    assert r.exit_code == 2 and "mpc.horizn" in r.output and "unknown key" in r.output
+    ok = tmp_path / "ok.toml"
+    ok.write_text("[mpc]\nhorizon = 8\n")
+    r = CliRunner().invoke(app, ["simulate", "--controller", "rbc", "--days", "0.01", "--control", str(ok)])
+    assert r.exit_code == 2 and "applies to the 'mpc' controller" in r.output

@@ -77,17 +77,20 @@ def bench_mpc(horizons: tuple[int, ...] = (6, 12, 24), hours: float = 24.0, star
     return out
 
 
-def bench_loop(days: float = 42.0, start: str = "2021-01-10", seed: int = 1) -> dict:
-    """Wall time of the full closed loop: 1-Hz plant and sensors, 1-Hz EKF, MPC every 5 min."""
+def bench_loop(
+    days: float = 42.0, start: str = "2021-01-10", seed: int = 1, control: ControlConfig | None = None
+) -> dict:
+    """Wall time of the full closed loop: 1-Hz plant and sensors, 1-Hz EKF, MPC every 5 min
+    (configured by ``control``)."""
     from flocktwin.control.mpc_controller import MPCController
     from flocktwin.study.closed_loop import run_closed_loop
 
     pin = _one_core()
     cfg = load_preset("default", {"scenario": {"days": days, "start": start, "seed": seed}})
     warm = load_preset("default", {"scenario": {"days": 0.05, "start": start}})
-    run_closed_loop(warm, MPCController(), seed=seed)  # compile / load the numba cache
+    run_closed_loop(warm, MPCController(control), seed=seed)  # compile / load the numba cache
     t0 = time.perf_counter()
-    ctl = MPCController()
+    ctl = MPCController(control)
     res = run_closed_loop(cfg, ctl, seed=seed)
     wall = time.perf_counter() - t0
     qp = sum(r.solve_ms for r in ctl.records) / 1e3
@@ -101,5 +104,9 @@ def bench_loop(days: float = 42.0, start: str = "2021-01-10", seed: int = 1) -> 
         "qp_s": qp,
         "real_time_factor": days * 86400.0 / wall,
         "goal_s": 30.0,
+        "welfare_strategy": ctl.config.mpc.welfare_strategy,
+        "unsolved_qps": ctl.slack_summary()["unsolved"],
         "time_in_tnz_pct": res.kpis["time_in_tnz_pct"],
+        "nh3_hours_over_20ppm": res.kpis["nh3_hours_over_20ppm"],
+        "energy_total_kwh": res.kpis["energy_total_kwh"],
     }

@@ -44,6 +44,30 @@ def _progress() -> Progress:
     )
 
 
+def _control(path: Path | None):
+    """The MPC/planner/tariff configuration from ``--control FILE`` (defaults without it)."""
+    if path is None:
+        return None
+    from flocktwin.config.control import load_control_config
+
+    try:
+        return load_control_config(path)
+    except ConfigError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+CONTROL_HELP = "TOML with [mpc], [planner], [tariff] tables for the MPC (see docs/mpc.md)."
+
+
+def _emit(res: dict, json_out: bool, title: str) -> None:
+    """A benchmark's result as JSON (``--json``) or as a table."""
+    if json_out:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        console.print(_kpi_table(title, res))
+
+
 def _kpi_table(title: str, kpis: dict[str, float], keys: list[str] | None = None) -> Table:
     t = Table(title=title)
     t.add_column("KPI")
@@ -73,11 +97,12 @@ def simulate(
     weather: Annotated[str | None, typer.Option(help="'greensboro', 'synthetic' or a TMY2/TMY3/EPW path.")] = None,
     start: Annotated[str | None, typer.Option(help="Placement date, YYYY-MM-DD.")] = None,
     days: Annotated[float | None, typer.Option(help="Simulated days.")] = None,
-    controller: Annotated[str, typer.Option(help="'rbc', 'curve' or package.module:Class.")] = "rbc",
+    controller: Annotated[str, typer.Option(help="'rbc', 'curve', 'mpc' or package.module:Class.")] = "rbc",
     seed: Annotated[int | None, typer.Option(help="Random seed (noise, weather, biology).")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Output folder (default runs/<preset>-<controller>-s<seed>).")
     ] = None,
+    control: Annotated[Path | None, typer.Option(help=CONTROL_HELP)] = None,
 ) -> None:
     """Run one flock cycle in closed loop and write timeseries.parquet, kpis.json and a plot."""
     from flocktwin.control import ControllerError, load_controller
@@ -99,7 +124,7 @@ def simulate(
         ov["scenario"]["seed"] = seed
     cfg = _config(preset, config, ov)
     try:
-        ctl = load_controller(controller)
+        ctl = load_controller(controller, _control(control))
     except ControllerError as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from exc
@@ -219,6 +244,7 @@ def study(
     quick: Annotated[
         bool, typer.Option(help="Short version (phase 2: 1 day, 6 h outage; phase 3: 2 days, 1 seed).")
     ] = False,
+    control: Annotated[Path | None, typer.Option(help="Phase 3: " + CONTROL_HELP)] = None,
 ) -> None:
     """The reference design's study: by default phase 3, the 42-day closed loop of the RBC,
     the curve controller and the MPC in winter and summer, side by side with Table II."""
@@ -226,7 +252,9 @@ def study(
         shadow(out=out, preset=preset, config=None, calib_hours=1000.0, test_hours=500.0, seed=seed, quick=quick)
         return
     if phase == 3:
-        _study_phase3(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else seeds, workers, quick)
+        _study_phase3(
+            out, preset, 2.0 if quick else (days or 42.0), 1 if quick else seeds, workers, quick, _control(control)
+        )
         return
     if phase != 2:
         console.print("[red]error:[/red] --phase must be 1, 2 or 3")
@@ -263,7 +291,9 @@ def study(
     console.print(f"wrote {out / 'bandwidth.json'}")
 
 
-def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: int, quick: bool) -> None:
+def _study_phase3(
+    out: Path, preset: str, days: float, n_seeds: int, workers: int, quick: bool, control: object | None
+) -> None:
     from flocktwin.study.bandwidth import run_bandwidth
     from flocktwin.study.phase3 import column_names, run_phase3, table_rows, write_report
 
@@ -279,7 +309,13 @@ def _study_phase3(out: Path, preset: str, days: float, n_seeds: int, workers: in
     with _progress() as prog:
         task = prog.add_task("phase 3: closed loop", total=1.0)
         st = run_phase3(
-            cfg, seeds=seeds, days=days, out=out, workers=workers, progress=lambda f: prog.update(task, completed=f)
+            cfg,
+            seeds=seeds,
+            days=days,
+            out=out,
+            workers=workers,
+            progress=lambda f: prog.update(task, completed=f),
+            control=control,
         )
         bw_days, outage = (1.0, 6.0) if quick else (7.0, 24.0)
         task2 = prog.add_task(f"phase 2 row: bandwidth over {bw_days:g} d", total=1.0)
@@ -439,11 +475,7 @@ def bench_plant(
     """Wall time and real-time factor of the plant at a 1-s step with all sensors."""
     from flocktwin.bench import bench_plant as run
 
-    res = run(days=days, chunk_s=chunk_s)
-    if json_out:
-        typer.echo(json.dumps(res, indent=2))
-        return
-    console.print(_kpi_table("plant benchmark (one core)", res))
+    _emit(run(days=days, chunk_s=chunk_s), json_out, "plant benchmark (one core)")
 
 
 @app.command()
@@ -471,11 +503,7 @@ def bench_ekf(
     """EKF cost per 1-Hz predict+update on one core."""
     from flocktwin.bench import bench_ekf as run
 
-    res = run(hours=hours)
-    if json_out:
-        typer.echo(json.dumps(res, indent=2))
-        return
-    console.print(_kpi_table("EKF benchmark (one core)", res))
+    _emit(run(hours=hours), json_out, "EKF benchmark (one core)")
 
 
 @bench_app.command("mpc")
@@ -517,15 +545,12 @@ def bench_mpc(
 def bench_loop(
     days: Annotated[float, typer.Option(help="Simulated days.")] = 42.0,
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+    control: Annotated[Path | None, typer.Option(help=CONTROL_HELP)] = None,
 ) -> None:
     """Wall time of the full closed loop (1-Hz plant, sensors, EKF; MPC every 5 min)."""
     from flocktwin.bench_control import bench_loop as run
 
-    res = run(days=days)
-    if json_out:
-        typer.echo(json.dumps(res, indent=2))
-        return
-    console.print(_kpi_table("closed-loop benchmark", res))
+    _emit(run(days=days, control=_control(control)), json_out, "closed-loop benchmark")
 
 
 def main() -> None:  # pragma: no cover

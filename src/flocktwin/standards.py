@@ -42,3 +42,18 @@ def minimum_ventilation(weight_kg: float) -> float:
 def chill_factor(age_d: float) -> float:
     """SKOV chill factor for the flock age. [-]"""
     return float(np.interp(age_d, CHILL_DAYS, CHILL_FACTOR))
+
+
+def chill_slope(age_d):
+    """Felt-temperature drop per m/s of air speed: the SKOV factor scaled to 2 K/(m/s) at
+    six weeks (works on arrays). [K/(m/s)]"""
+    return 2.0 * np.interp(age_d, CHILL_DAYS, CHILL_FACTOR) / 3.0
+
+
+def welfare_band(welfare, age_d: float) -> tuple[float, float]:
+    """The admissible air-temperature band of a ``WelfareConfig`` for the flock age: the
+    Ross target minus/plus its margins, or the fixed band preset. [°C]"""
+    if welfare.tnz_mode == "fixed":
+        return float(welfare.fixed_band_c[0]), float(welfare.fixed_band_c[1])
+    t = target_temperature(age_d)
+    return t - welfare.tnz_below_k, t + welfare.tnz_above_k

@@ -31,6 +31,19 @@ TWIN_STREAM = "twin"
 VARIABLES = ("t_air", "co2", "nh3", "w")
 
 
+def sync_errors(pred: np.ndarray, ref: np.ndarray, t_out: float, p: np.ndarray) -> dict[str, float]:
+    """Relative difference of two twin states on the key predictions: air temperature
+    relative to its excess over outdoors (at least 1 K), CO2 above outdoors (at least
+    50 ppm), NH3 (at least 1 ppm), humidity ratio. [-]"""
+    ya, yb = h_batch(pred[None], p)[0], h_batch(ref[None], p)[0]
+    return {
+        "t_air": abs(ya[T.Y_T] - yb[T.Y_T]) / max(abs(yb[T.Y_T] - t_out), 1.0),
+        "co2": abs(ya[T.Y_CO2] - yb[T.Y_CO2]) / max(yb[T.Y_CO2] - p[T.P_CO2_OUT], 50.0),
+        "nh3": abs(ya[T.Y_NH3] - yb[T.Y_NH3]) / max(yb[T.Y_NH3], 1.0),
+        "w": abs(pred[T.X_W] - ref[T.X_W]) / max(ref[T.X_W], 1e-3),
+    }
+
+
 @dataclass
 class _Farm:
     x: np.ndarray | None = None
@@ -93,24 +106,13 @@ class CloudTwinSync:
         w[T.W_ACT] = 1.0
         assert f.x is not None
         pred = simulate(f.x, np.tile(u, (60, 1)), np.tile(w, (60, 1)), self.p, 60.0)[-1]
-        co2_out = self.p[T.P_CO2_OUT]
-
-        def rel(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
-            ya, yb = h_batch(a[None], self.p)[0], h_batch(b[None], self.p)[0]
-            return {
-                "t_air": abs(ya[T.Y_T] - yb[T.Y_T]) / max(abs(yb[T.Y_T] - t_out), 1.0),
-                "co2": abs(ya[T.Y_CO2] - yb[T.Y_CO2]) / max(yb[T.Y_CO2] - co2_out, 50.0),
-                "nh3": abs(ya[T.Y_NH3] - yb[T.Y_NH3]) / max(yb[T.Y_NH3], 1.0),
-                "w": abs(a[T.X_W] - b[T.X_W]) / max(b[T.X_W], 1e-3),
-            }
-
-        for k, v in rel(pred, x_new).items():
+        for k, v in sync_errors(pred, x_new, t_out, self.p).items():
             f.model_error[k].append(v)
         names = [f"pred_{n}" for n in T.STATE_NAMES[:5]]
         if all(n in diag for n in names):
             edge_pred = x_new.copy()
             edge_pred[:5] = [diag[n] for n in names]
-            for k, v in rel(pred, edge_pred).items():
+            for k, v in sync_errors(pred, edge_pred, t_out, self.p).items():
                 f.errors[k].append(v)
 
     def summary(self, farm: str, which: str = "sync") -> dict[str, dict[str, float]]:

@@ -61,8 +61,7 @@ class MpcConfig(_Strict):
         ge=0,
         le=3,
         description="Band tightening for the spread between the twin (house mean) and bird-level felt"
-        " temperature. Measured over January seeds 1-3: 0.7 K gave 96.9/94.0/97.1 % TNZ; 1.2 K gave"
-        " 97.4/97.3/86.1 % (one long cold episode in seed 3), so 0.7 K stays. [K]",
+        " temperature. 0.7 K: see docs/mpc.md for the measured alternative (1.2 K). [K]",
     )
     backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
     backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
@@ -93,8 +92,7 @@ class MpcConfig(_Strict):
         ge=0,
         le=1,
         description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated."
-        " Off by default: measured at 0.3 (January, seeds 1-2) NH3 > 20 ppm fell 127 -> 51 h and 100 -> 67 h but"
-        " time in TNZ fell 97.4 -> 86.0 % and 94.3 -> 88.9 % (cold air at the pad end). [-]",
+        " Off by default: it trades time in the TNZ for NH3 (cold air at the pad end; measured in docs/mpc.md). [-]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
@@ -103,7 +101,7 @@ class MpcConfig(_Strict):
         description="'hard_then_soft': solve with hard welfare bounds, soften only if infeasible;"
         " 'exact_penalty': one softened solve whose penalty exceeds every multiplier, which returns the"
         " hard solution whenever one exists (Kerrigan & Maciejowski 2000) and skips infeasibility detection."
-        " Measured over a 42-day January cycle (seed 1): same KPIs, QP time 11.5 s vs 14 s, 0 vs 4-15 unsolved QPs.",
+        " Compared in docs/mpc.md (flocktwin bench loop --control FILE).",
     )
     max_iter: int = Field(4000, ge=10, le=100000, description="OSQP iteration cap. [-]")
 
@@ -117,8 +115,7 @@ class PlannerConfig(_Strict):
         ge=0,
         le=3,
         description="The plan may move the reference at most this far from the Ross target. 0 = comfort first:"
-        " the bird-level felt temperature runs below the twin's house mean, so a lower reference costs TNZ"
-        " (see docs/mpc.md). [K]",
+        " the bird-level felt temperature runs below the twin's house mean, so a lower reference costs TNZ. [K]",
     )
     q_temp: float = Field(0.02, ge=0, le=1e3, description="Comfort weight of the planner. [$/K² per step]")
 

@@ -104,8 +104,17 @@ BUILTIN = {
 }
 
 
-def load_controller(ref: str) -> Controller:
-    """Build a controller from a built-in name (``rbc``) or ``package.module:Class``."""
+def load_controller(ref: str, control: object | None = None) -> Controller:
+    """Build a controller from a built-in name (``rbc``) or ``package.module:Class``.
+
+    ``control`` (a ``ControlConfig``) configures the built-in MPC; other controllers
+    refuse it rather than ignore it."""
+    if control is not None:
+        if ref != "mpc":
+            raise ControllerError(f"a control configuration applies to the 'mpc' controller, not {ref!r}")
+        from flocktwin.control.mpc_controller import MPCController
+
+        return MPCController(control)  # type: ignore[arg-type]
     target = BUILTIN.get(ref, ref)
     if ":" not in target:
         raise ControllerError(

@@ -26,7 +26,6 @@ NXR = 5
 R_TA, R_TW, R_CO2, R_NH3, R_W = range(5)
 NUQ = 4
 Q_SW, Q_TU, Q_HT, Q_PAD = range(4)
-QP_INPUT_NAMES = ("fan_sidewall", "fan_tunnel", "heater", "pad")
 TWIN_COL = np.array([U_SW, U_TU, U_HT, U_PAD], dtype=np.int64)
 
 _PADE6 = np.array([1.0, 1 / 2, 5 / 44, 1 / 66, 1 / 792, 1 / 15840, 1 / 665280])

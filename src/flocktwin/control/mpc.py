@@ -44,8 +44,6 @@ log = logging.getLogger(__name__)
 
 NS = 5  # slacks per stage: T low, T high, NH3, CO2, RH
 S_TLO, S_THI, S_NH3, S_CO2, S_RH = range(NS)
-SLACK_UNITS = ("K", "K", "ppm", "ppm", "%")
-SLACK_NAMES = ("t_low", "t_high", "nh3", "co2", "rh")
 _SLACK_SCALE = np.array([1.0, 1.0, 1.0, 100.0, 5.0])  # one slack unit in its physical unit
 NWR = 6  # welfare rows per stage
 ROWS_PER_STAGE = NXR + 2 * NUQ + NWR + NS + 2
@@ -99,10 +97,6 @@ class MpcSolution:
     solve_ms: float
     objective: float
     notes: list[str] = field(default_factory=list)
-
-    @property
-    def slack_max(self) -> dict[str, float]:
-        return {n: float(self.slack[:, i].max()) for i, n in enumerate(SLACK_NAMES)}
 
 
 # ----------------------------------------------------------------------------- QP assembly
@@ -416,7 +410,7 @@ class LtvMpc:
                 eps_rel=self.eps,
                 max_iter=self.max_iter,
                 adaptive_rho=True,
-                check_termination=25,  # measured: fewer residual checks, ~20 % less QP time
+                check_termination=25,  # fewer residual checks than the default 10 (less QP time in development runs)
             )
         else:
             px = _csc_data(self._pslot, pv, self._pnnz)

@@ -54,21 +54,6 @@ class SolveRecord:
     plan_used: bool
 
 
-def welfare_band(ctx_welfare, age_d: float) -> tuple[float, float]:
-    """Thermoneutral band for the age (or the fixed band preset). [°C]"""
-    w = ctx_welfare
-    if w.tnz_mode == "fixed":
-        return float(w.fixed_band_c[0]), float(w.fixed_band_c[1])
-    tgt = standards.target_temperature(age_d)
-    return tgt - w.tnz_below_k, tgt + w.tnz_above_k
-
-
-def chill_slope(age_d: float) -> float:
-    """Felt-temperature drop per m/s of air speed (SKOV factor scaled to 2 K/(m/s) at
-    six weeks, the curve controller's rule). [K/(m/s)]"""
-    return 2.0 * standards.chill_factor(age_d) / 3.0
-
-
 class MPCController(Controller):
     """Welfare-constrained LTV MPC on the twin with a 1-Hz EKF (see module docstring)."""
 
@@ -209,7 +194,7 @@ class MPCController(Controller):
         ev = self.p[T.P_VENT_EFF]
         q_sw, q_tu = ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]
         ages = t_end / 86400.0
-        slope = 2.0 * np.interp(ages, standards.CHILL_DAYS, standards.CHILL_FACTOR) / 3.0  # = chill_slope
+        slope = standards.chill_slope(ages)
         gain = slope * q_tu / self.area
         active = (Ubar[:, Q_TU] * q_tu / self.area > 0.05).astype(float)
         target = np.interp(ages, standards.TARGET_DAYS, standards.TARGET_C)
@@ -245,7 +230,7 @@ class MPCController(Controller):
         flow_min = np.minimum(flow_min, 0.9 * (q_sw * self.u_hi[Q_SW] + q_tu * self.u_hi[Q_TU]))
         u_hi = np.tile(self.u_hi, (N, 1))
         tgt = standards.target_temperature(t_s / 86400.0)
-        hot = x0[T.X_TA] > welfare_band(self.ctx.welfare, t_s / 86400.0)[1]
+        hot = x0[T.X_TA] > standards.welfare_band(self.ctx.welfare, t_s / 86400.0)[1]
         if not hot and float(np.mean(W[:, T.W_TOUT])) < tgt - m.tunnel_outdoor_margin_k:
             # minimum-ventilation mode: ramp the tunnel down within the rate limit, pads off;
             # transitional ventilation: once the side-wall fans are saturated, a few tunnel

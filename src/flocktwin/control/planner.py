@@ -10,9 +10,8 @@ reference, bounded to ``reference_band_k`` around the Ross target (0 by default:
 first), together with the planned energy cost.
 
 A single 24-h QP at hour-long steps was tried first and rejected: hour-long steps
-linearise the bilinear ventilation terms far too coarsely (one step predicted -8 °C from
-22 °C) and OSQP needed 50,000-100,000 iterations; the day-long receding-horizon roll-out at
-the edge step solves 288 small QPs in well under a second.
+linearise the bilinear ventilation terms far too coarsely and OSQP converged slowly; the
+day-long receding-horizon roll-out at the edge step solves 288 small, well-conditioned QPs.
 """
 
 from __future__ import annotations

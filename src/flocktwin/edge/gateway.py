@@ -36,6 +36,7 @@ import numpy as np
 from flocktwin.config.models import HouseConfig
 from flocktwin.control import load_controller
 from flocktwin.control.base import controller_context
+from flocktwin.control.plan import Plan
 from flocktwin.edge.mqtt import EdgeMqtt
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.policy import (
@@ -148,7 +149,8 @@ def run_gateway(
     state: dict = {}
     twin_prev: np.ndarray | None = None
     override: _Override | None = None
-    sent_today = 0.0
+    sent_at_day_start = 0
+    hour_bytes = 0.0
     day = 0
     y = house.advance({}, 1.0)
     if observe is not None:
@@ -193,8 +195,6 @@ def run_gateway(
                 override = _Override(msg, t0=house.t, t_end=house.t + n * msg.step_s)
             temps = msg.setpoints.get(TEMPERATURE_KEY)
             if temps and hasattr(ctl, "receive_plan"):
-                from flocktwin.control.plan import Plan
-
                 ctl.receive_plan(  # type: ignore[attr-defined]
                     Plan(issued_s=house.t, t0_s=house.t, dt_s=msg.step_s, reference_c=np.asarray(temps, float))
                 )
@@ -202,8 +202,6 @@ def run_gateway(
         elif isinstance(msg, HardSyncRequest):
             if hasattr(ctl, "twin_snapshot"):
                 x = ctl.twin_snapshot()  # type: ignore[attr-defined]
-                from flocktwin.twin.layout import STATE_NAMES
-
                 snap = {n: float(v) for n, v in zip(STATE_NAMES, x, strict=True)}
             else:
                 snap = {k: v for k, v in latest.items() if math.isfinite(v)}
@@ -225,7 +223,7 @@ def run_gateway(
 
     def flush() -> None:
         """History behind live data: a token budget per wall second and the offload policy."""
-        nonlocal last_flush, sent_today
+        nonlocal last_flush
         now = time.monotonic()
         budget = int(lim.history_per_s * (now - last_flush))
         if budget <= 0:
@@ -234,12 +232,11 @@ def run_gateway(
         hour = (house.t / 3600.0) % 24.0
         off_peak = lim.off_peak_hours[0] <= hour < lim.off_peak_hours[1]
         ls = LinkState(up=link.connected.is_set(), bandwidth_bps=lim.bandwidth_bps, loss=lim.loss)
-        # a typical hour of history is ~100 kB; above budget only welfare records go now
-        left = lim.daily_budget_bytes - sent_today
-        ok = offload_decision(5, 100_000, ls, left, off_peak) is Offload.NOW
-        n = link.flush(max_records=budget, max_priority=9 if ok else 1)
-        sent_today += 300.0 * n  # mean frame size of the hourly records
-        st.flushed += n
+        # the offload policy judges one hour of history as a batch, sized by what the last
+        # hour put into the outbox; over the day's budget only welfare records go now
+        left = lim.daily_budget_bytes - (link.bytes_sent - sent_at_day_start)
+        ok = offload_decision(5, max(int(hour_bytes), 1), ls, left, off_peak) is Offload.NOW
+        st.flushed += link.flush(max_records=budget, max_priority=9 if ok else 1)
 
     try:
         for _ in range(int(hours)):
@@ -273,6 +270,7 @@ def run_gateway(
                         st.live_published += int(link.publish_live(topic, payload, qos, retain))
                     next_live = house.t + 60.0
             t = np.concatenate(ts)
+            put_before = ob.bytes_put
             for stream, prio, kind, build in hour_records(farm, names, t, np.vstack(rows), epoch, state):
                 ob.put(stream, prio, int(kind), time.time(), lambda s, b=build: encode(b(s)))
                 st.records += 1
@@ -296,8 +294,9 @@ def run_gateway(
                 st.records += 1
                 twin_prev = x_now
             st.hours += 1
+            hour_bytes = float(ob.bytes_put - put_before)
             if int(house.t // 86400) != day:
-                day, sent_today = int(house.t // 86400), 0.0
+                day, sent_at_day_start = int(house.t // 86400), link.bytes_sent
             flush()
             if on_hour is not None:
                 on_hour(st)

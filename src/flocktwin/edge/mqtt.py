@@ -82,6 +82,7 @@ class EdgeMqtt:
         self.farm = farm
         self.connected = threading.Event()
         self.acks = 0
+        self.bytes_sent = 0  # frame bytes handed to the broker (history, not live data)
         self.rejected_down = 0
         self.inbox: deque = deque(maxlen=1000)  # cloud -> edge messages for the control loop
         self._on_connected = on_connected
@@ -149,6 +150,7 @@ class EdgeMqtt:
             if info.rc != mqtt.MQTT_ERR_SUCCESS:
                 break
             n += 1
+            self.bytes_sent += len(r.frame)
         return n
 
     def close(self) -> None:

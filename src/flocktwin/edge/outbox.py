@@ -62,6 +62,7 @@ class Outbox:
     """Thread-safe: every method holds the outbox lock."""
 
     def __init__(self, path: str | Path, cap_bytes: int = 512 * 1024 * 1024) -> None:
+        self.bytes_put = 0  # frame bytes committed since this process opened the outbox
         self._lock = threading.RLock()
         self.path = str(path)
         self.cap_bytes = cap_bytes
@@ -98,6 +99,7 @@ class Outbox:
         except BaseException:
             cur.execute("ROLLBACK")
             raise
+        self.bytes_put += len(frame)
         return seq
 
     def _make_room(self, cur: sqlite3.Cursor, need: int, priority: int, now: float) -> None:

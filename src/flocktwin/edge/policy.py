@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-from flocktwin import standards
 from flocktwin.config.models import WelfareConfig
 from flocktwin.edge.protocol import Event, SetpointPlan
+from flocktwin.standards import welfare_band
 from flocktwin.testbed.interface import InterfaceSpec
 
 TEMPERATURE_KEY = "t_air_setpoint_c"
@@ -24,14 +24,6 @@ TEMPERATURE_KEY = "t_air_setpoint_c"
 class OverrideDecision:
     accepted: bool
     reason: str
-
-
-def welfare_band(welfare: WelfareConfig, age_d: float) -> tuple[float, float]:
-    """The admissible air-temperature band for the flock age. [°C]"""
-    if welfare.tnz_mode == "fixed":
-        return welfare.fixed_band_c
-    t = standards.target_temperature(age_d)
-    return t - welfare.tnz_below_k, t + welfare.tnz_above_k
 
 
 def check_override(

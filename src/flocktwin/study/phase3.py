@@ -63,7 +63,9 @@ class RunSpec:
     days: float
 
 
-def _run_one(cfg_json: str, spec: RunSpec, out: str | None, plot: bool) -> dict[str, object]:
+def _run_one(
+    cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_json: str | None = None
+) -> dict[str, object]:
     """One closed-loop cycle (runs in a worker process)."""
     from flocktwin.control import load_controller
     from flocktwin.study.closed_loop import run_closed_loop
@@ -72,7 +74,10 @@ def _run_one(cfg_json: str, spec: RunSpec, out: str | None, plot: bool) -> dict[
     base = HouseConfig.model_validate_json(cfg_json)
     sc = base.scenario.model_copy(update={"start": spec.start, "days": spec.days, "seed": spec.seed})
     cfg = base.model_copy(update={"scenario": sc, "name": f"{base.name}-{spec.season}"})
-    ctl = load_controller(spec.controller)
+    from flocktwin.config.control import ControlConfig
+
+    control = ControlConfig.model_validate_json(control_json) if control_json and spec.controller == "mpc" else None
+    ctl = load_controller(spec.controller, control)
     t0 = time.perf_counter()
     res = run_closed_loop(cfg, ctl, seed=spec.seed, planner=spec.controller == "mpc")
     row: dict[str, object] = {
@@ -104,8 +109,10 @@ def run_phase3(
     out: Path | None = None,
     workers: int = 2,
     progress: Callable[[float], None] | None = None,
+    control: object | None = None,
 ) -> dict[str, object]:
-    """Run every (controller, season, seed) and aggregate. Writes plots into ``out``."""
+    """Run every (controller, season, seed) and aggregate. Writes plots into ``out``.
+    ``control`` (a ``ControlConfig``) configures the MPC."""
     seasons = seasons or SEASONS
     specs = [RunSpec(c, s, d, seed, days) for c in controllers for s, d in seasons.items() for seed in seeds]
     if out is not None:
@@ -114,7 +121,11 @@ def run_phase3(
     rows: list[dict[str, object]] = []
     t0 = time.perf_counter()
     first = {(sp.controller, sp.season): sp.seed for sp in reversed(specs)}
-    args = [(cfg_json, sp, str(out) if out else None, first[(sp.controller, sp.season)] == sp.seed) for sp in specs]
+    control_json = control.model_dump_json() if control is not None else None  # type: ignore[attr-defined]
+    args = [
+        (cfg_json, sp, str(out) if out else None, first[(sp.controller, sp.season)] == sp.seed, control_json)
+        for sp in specs
+    ]
     if workers <= 1:
         for i, a in enumerate(args):
             rows.append(_run_one(*a))

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from flocktwin.cloud.twin_sync import sync_errors
 from flocktwin.config.models import HouseConfig
 from flocktwin.study.shadow import record_flock
 from flocktwin.twin import layout as T
-from flocktwin.twin.model import h_batch, simulate
+from flocktwin.twin.model import simulate
 from flocktwin.twin.params import nominal_params
 
 
@@ -35,11 +36,8 @@ def run_sync_error(cfg: HouseConfig, hours: float = 72.0, seed: int = 1) -> dict
         Wm = np.repeat(W.mean(axis=0, keepdims=True), 60, axis=0)
         cloud = simulate(x0, Um, Wm, p, 60.0)[-1]
         t_out = float(W[:, T.W_TOUT].mean())
-        ye, yc = h_batch(edge[None], p)[0], h_batch(cloud[None], p)[0]
-        rel["t_air"].append(abs(yc[T.Y_T] - ye[T.Y_T]) / max(abs(ye[T.Y_T] - t_out), 1.0))
-        rel["co2"].append(abs(yc[T.Y_CO2] - ye[T.Y_CO2]) / max(ye[T.Y_CO2] - p[T.P_CO2_OUT], 50.0))
-        rel["nh3"].append(abs(yc[T.Y_NH3] - ye[T.Y_NH3]) / max(ye[T.Y_NH3], 1.0))
-        rel["w"].append(abs(cloud[T.X_W] - edge[T.X_W]) / max(edge[T.X_W], 1e-3))
+        for k, v in sync_errors(cloud, edge, t_out, p).items():
+            rel[k].append(v)
     out = {
         k: {"mean_pct": 100.0 * float(np.mean(v)), "p95_pct": 100.0 * float(np.percentile(v, 95))}
         for k, v in rel.items()
