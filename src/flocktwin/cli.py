@@ -442,6 +442,11 @@ def cloud(
             console.print(
                 f"soft sync {farm}: " + ", ".join(f"{k} {v['mean_pct']:.2f} % (n={v['n']})" for k, v in se.items())
             )
+            me = sync.summary(farm, which="model")
+            console.print(
+                f"cloud twin vs next edge estimate {farm}: "
+                + ", ".join(f"{k} {v['mean_pct']:.1f} %" for k, v in me.items())
+            )
 
 
 @app.command()
