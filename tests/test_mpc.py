@@ -164,7 +164,7 @@ def test_osqp_assembly_equals_cvxpy_formulation(mpc_ctl):
     from flocktwin.control.mpc_cvxpy import solve_cvxpy
 
     ctl = mpc_ctl
-    x0 = ctl.ekf.x.copy()
+    x0 = ctl.ekf.state.copy()
     w = ctl.mpc.w
     for soft in (False, True):
         d, _, _ = ctl.stage_data(600.0, x0)
@@ -226,7 +226,7 @@ def test_day_ahead_planner_is_cost_optimal_within_its_band(mpc_ctl):
     from flocktwin.standards import target_temperature
 
     ctx = mpc_ctl.ctx
-    x = mpc_ctl.ekf.x.copy()  # multipliers from the EKF, a day-20 house state by hand:
+    x = mpc_ctl.ekf.state.copy()  # multipliers from the EKF, a day-20 house state by hand:
     t0 = 20 * 86400.0
     x[[T.X_TA, T.X_TW, T.X_CO2, T.X_NH3, T.X_W, T.X_M]] = [22.2, 15.0, 1500.0, 8.0, 6.0, 0.95]
     x[T.X_GN] = 0.05  # a low emission, so that heating is not capped by NH3 ventilation [g/s]

@@ -88,18 +88,30 @@ def test_compiled_filter_agrees_with_pure_functions(stream):
     x, P = e.x.copy(), e.P.copy()
     e.gate = 1e6  # no gating: compare the pure update path
     e.run(U[:200], W[:200], Y[:200])
-    Qd, R = e.Qd, e.R
+    Qd, R, tau = e.Qd, e.R, e.tau_b
+    nx, ng = T.NX, T.NYG
     for k in range(200):
-        A, _, _ = jacobians(0.0, x, U[k], W[k], p)
-        x, P = predict(x, P, x + f(0.0, x, U[k], W[k], p), np.eye(T.NX) + A, Qd)
-        for g in range(T.NYG):
+        # extended state: the twin state plus one Gauss-Markov sensor offset per group
+        A, _, _ = jacobians(0.0, x[:nx], U[k], W[k], p)
+        F = np.eye(nx + ng)
+        F[:nx, :nx] += A
+        F[nx:, nx:] -= np.diag(1.0 / tau)
+        fx = x + np.concatenate([f(0.0, x[:nx], U[k], W[k], p), -x[nx:] / tau])
+        x, P = predict(x, P, fx, F, Qd)
+        # the group means one at a time, h and H taken at the prediction (the outputs of
+        # later groups move by H dx): sequential Schmidt-Kalman scalar updates, the
+        # offsets being consider states (no gain)
+        H = np.hstack([h_jacobian(x[:nx], p), np.eye(ng)])
+        hx0, x_pred = h(x[:nx], p) + x[nx:], x.copy()
+        consider = np.arange(nx + ng) >= nx
+        for g in range(ng):
             cols = np.nonzero(obs.groups == g)[0]
             ok = cols[np.isfinite(Y[k, cols])]
             if ok.size == 0:
                 continue
-            hx, H = h(x, p), h_jacobian(x, p)
+            hx = hx0[g : g + 1] + H[g : g + 1] @ (x - x_pred)
             y = np.array([Y[k, ok].mean()])
-            x, P, _, _ = update(x, P, y, hx[g : g + 1], H[g : g + 1], np.array([[R[g] / ok.size]]))
+            x, P, _, _ = update(x, P, y, hx, H[g : g + 1], np.array([[R[g] / ok.size]]), consider)
     # two implementations of one filter: agreement to rounding over 200 steps
     np.testing.assert_allclose(e.x, x, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(e.P, P, rtol=1e-6, atol=1e-12)
@@ -123,4 +135,5 @@ def test_faulty_sensors_flagged_estimate_stays_close(stream):
     assert np.sqrt(np.mean(err_t**2)) < 0.5
     assert np.sqrt(np.mean(err_n**2)) < 2.0
     assert np.all(np.isfinite(X))
-    assert 0.0 < X[-1, T.X_MET] < 3.0 and 0.0 < X[-1, T.X_UA] < 10.0
+    # inside the projection bounds of the multipliers (ekf.run_ekf: theta_met 0.3-3, theta_ua 0.2-5)
+    assert 0.3 <= X[-1, T.X_MET] <= 3.0 and 0.2 <= X[-1, T.X_UA] <= 5.0

@@ -485,19 +485,31 @@ def bench_plant(
 
 @app.command()
 def consistency(
-    days: Annotated[float, typer.Option(help="Simulated days under the RBC.")] = 4.0,
-    seed: Annotated[int, typer.Option(help="Seed.")] = 3,
+    days: Annotated[float, typer.Option(help="Simulated days per run under the RBC.")] = 4.0,
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds (the tuning used 1-3).")] = "4,5,6,7,8",
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
-    """EKF consistency on the testbed: NIS per group and NEES against the truth."""
+    """EKF consistency on the testbed: Monte Carlo NIS per group and NEES against the truth."""
     from flocktwin.study.consistency import run_consistency
 
-    res = run_consistency(load_preset("default"), days=days, seed=seed)
+    try:
+        seed_list = tuple(int(s) for s in seeds.split(","))
+    except ValueError as exc:
+        raise typer.BadParameter(f"--seeds must be comma-separated integers, got {seeds!r}") from exc
+    res = run_consistency(load_preset("default"), days=days, seeds=seed_list)
     if json_out:
         typer.echo(json.dumps(res, indent=2))
         return
     lo, hi = res["band_95"]
-    console.print(f"NIS {res['nis']}; NEES {res['nees']}; 95 % band {lo:.2f}-{hi:.2f} (N={res['n_nees']})")
+    console.print(
+        f"{res['runs']} runs x {res['time_points']} time points; "
+        f"95 % band of a {res['runs']}-run mean {lo:.2f}-{hi:.2f}"
+    )
+    for key in ("nis", "nees"):
+        for g, v in res[key].items():
+            share = res[f"{key}_share_in_band"][g]
+            verdict = "consistent" if res[f"{key}_consistent"][g] else "NOT consistent"
+            console.print(f"{key.upper():4s} {g:6s} mean {v:5.2f}  in band {100 * share:5.1f} % of the time  {verdict}")
 
 
 @bench_app.command("ekf")

@@ -147,7 +147,7 @@ class MPCController(Controller):
         """The edge twin's state estimate (what soft sync sends to the cloud)."""
         if self.ekf is None:
             raise ControllerError("no estimate yet: observe() has not run")
-        return self.ekf.x.copy()
+        return self.ekf.state.copy()
 
     # -- the control step
     def _disturbances(self, t_s: float, times: np.ndarray) -> np.ndarray:
@@ -270,7 +270,7 @@ class MPCController(Controller):
             vals = np.array([[y[n] for n in self.names]])
             self.observe(Measurements(names=tuple(self.names), t=np.array([t_s]), values=vals))
         assert self.ekf is not None
-        x0 = self.ekf.x.copy()
+        x0 = self.ekf.state.copy()
         d, _Xn, plan_used = self.stage_data(t_s, x0)
         sol = self.mpc.solve(d, x0[PHYS], self.u_prev)
         self.last_solution = sol

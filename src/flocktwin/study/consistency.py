@@ -1,6 +1,16 @@
-"""EKF consistency on the testbed: time-averaged NIS per measurement group and NEES of
-air temperature, CO2 and NH3 against the true house means (scoring code), with the 95 %
-chi-square band of a mean of N one-degree-of-freedom terms."""
+"""EKF consistency on the testbed: the Monte Carlo NIS and NEES tests of Bar-Shalom, Li
+& Kirubarajan (2001), Estimation with Applications to Tracking, sec. 5.4.
+
+M seeded runs held out from the tuning (the tuning used seeds 1-3), each ``days`` under
+the RBC with blueprint parameters; scoring code reads the true house means. Every 5 min
+after a warm-up, the NIS of each measurement group and the NEES of air temperature,
+humidity ratio, CO2 and NH3 against the true house means are averaged over the M runs.
+Runs are independent, so each such average of M one-degree-of-freedom terms lies in the
+95 % band chi2(M)/M with probability 0.95 if the filter is consistent, however strongly
+the errors are correlated in time (a sensor offset lasts a whole run). The test reports
+the share of time points inside the band and calls a quantity consistent when the share
+is at least 90 % (95 % expected; the margin covers the finite, correlated time points).
+"""
 
 from __future__ import annotations
 
@@ -15,8 +25,14 @@ from flocktwin.twin import layout as T
 from flocktwin.twin.observe import Observer, start_ekf
 from flocktwin.twin.params import nominal_params
 
+NEES_STATES = ("t_air", "w", "co2", "nh3")
+NIS_GROUPS = ("t", "rh", "co2", "nh3")
+_IDX = (T.X_TA, T.X_W, T.X_CO2, T.X_NH3)
 
-def run_consistency(cfg: HouseConfig, days: float = 4.0, seed: int = 3, warmup_h: float = 3.0) -> dict:
+
+def _one_run(cfg: HouseConfig, days: float, seed: int, warmup_h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(NEES series (n, 4), NIS series (n, 4)) of one seeded run, one row per 5-min block
+    after the warm-up (each block holds one NIS sample per group)."""
     house = make_house(cfg, seed)
     ctl = load_controller("rbc")
     ctl.reset(controller_context(house))
@@ -25,29 +41,56 @@ def run_consistency(cfg: HouseConfig, days: float = 4.0, seed: int = 3, warmup_h
     obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
     y = house.advance({}, 1.0)
     ekf = None
-    nees = []
+    nees, nis = [], []
     for k in range(int(days * 288)):
         u = ctl.step(house.t, y.latest())
         y = house.advance(u, 300.0)
         U, W, Y = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
         if ekf is None:
             ekf = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
+        before = ekf.stats[:, :2].copy()
         ekf.run(U, W, Y)
+        d = ekf.stats[:, :2] - before
         if k * 300.0 >= warmup_h * 3600.0:
             Z = house.oracle().zone_state()
-            err = np.array(
-                [ekf.x[T.X_TA] - Z.t_air_c.mean(), ekf.x[T.X_CO2] - Z.co2_ppm.mean(), ekf.x[T.X_NH3] - Z.nh3_ppm.mean()]
-            )
-            var = np.array([ekf.P[T.X_TA, T.X_TA], ekf.P[T.X_CO2, T.X_CO2], ekf.P[T.X_NH3, T.X_NH3]])
+            truth = np.array([Z.t_air_c.mean(), 1000.0 * Z.humidity_ratio.mean(), Z.co2_ppm.mean(), Z.nh3_ppm.mean()])
+            x = ekf.state
+            err = np.array([x[i] for i in _IDX]) - truth
+            var = np.array([ekf.P[i, i] for i in _IDX])
             nees.append(err**2 / var)
-    assert ekf is not None
-    n = len(nees)
-    ne = np.array(nees)
-    nis = ekf.mean_nis()
-    return {
-        "nis": {g: float(v) for g, v in zip(("t", "rh", "co2", "nh3"), nis, strict=True)},
-        "nees": {g: float(v) for g, v in zip(("t_air", "co2", "nh3"), ne.mean(axis=0), strict=True)},
-        "band_95": [float(chi2.ppf(0.025, n) / n), float(chi2.ppf(0.975, n) / n)],
-        "n_nees": n,
-        "meta": {"days": days, "seed": seed, "controller": "rbc", "start": str(cfg.scenario.start)},
-    }
+            # a group with no accepted sample in the block (all flagged) counts as missing
+            nis.append(np.where(d[:, 1] > 0, d[:, 0] / np.maximum(d[:, 1], 1.0), np.nan))
+    if not nees:
+        raise ValueError("consistency: days too short for a block after the warm-up")
+    return np.array(nees), np.array(nis)
+
+
+def _band(m: int) -> tuple[float, float]:
+    """95 % band of a mean of m one-degree-of-freedom chi-square terms."""
+    return float(chi2.ppf(0.025, m) / m), float(chi2.ppf(0.975, m) / m)
+
+
+SHARE_MIN = 0.90
+
+
+def run_consistency(
+    cfg: HouseConfig, days: float = 4.0, seeds: tuple[int, ...] = (4, 5, 6, 7, 8), warmup_h: float = 3.0
+) -> dict:
+    """Monte Carlo NIS and NEES of the default EKF over ``seeds`` (see the module docstring)."""
+    if len(seeds) < 2:
+        raise ValueError("consistency: the Monte Carlo test needs at least two seeds")
+    runs = [_one_run(cfg, days, s, warmup_h) for s in seeds]
+    n = min(r[0].shape[0] for r in runs)
+    m = len(runs)
+    nees_mc = np.mean([r[0][:n] for r in runs], axis=0)  # (n, 4): run average per time
+    nis_mc = np.nanmean([r[1][:n] for r in runs], axis=0)
+    lo, hi = _band(m)
+    out: dict = {"band_95": [lo, hi], "runs": m, "time_points": n}
+    for key, series, names in (("nis", nis_mc, NIS_GROUPS), ("nees", nees_mc, NEES_STATES)):
+        share = ((series >= lo) & (series <= hi)).mean(axis=0)
+        out[key] = {g: float(v) for g, v in zip(names, np.nanmean(series, axis=0), strict=True)}
+        out[f"{key}_share_in_band"] = {g: float(v) for g, v in zip(names, share, strict=True)}
+        out[f"{key}_consistent"] = {g: bool(v >= SHARE_MIN) for g, v in zip(names, share, strict=True)}
+    out["nees_per_seed"] = {str(s): [float(v) for v in r[0].mean(axis=0)] for s, r in zip(seeds, runs, strict=True)}
+    out["meta"] = {"days": days, "seeds": list(seeds), "controller": "rbc", "start": str(cfg.scenario.start)}
+    return out

@@ -85,7 +85,7 @@ def record_flock(
             if ekf is None:
                 ekf = start_ekf(obs, Yk, Wk, p_ekf, cfg.flock.birds_placed)
             ekf.run(Uk, Wk, Yk)
-            X[k] = ekf.x
+            X[k] = ekf.state
         if progress is not None and k % 600 == 0:
             progress(k / n_min)
     logdf = house.oracle().log()

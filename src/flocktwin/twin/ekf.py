@@ -34,14 +34,24 @@ def predict(
 
 
 def update(
-    x: np.ndarray, P: np.ndarray, y: np.ndarray, hx: np.ndarray, H: np.ndarray, R: np.ndarray
+    x: np.ndarray,
+    P: np.ndarray,
+    y: np.ndarray,
+    hx: np.ndarray,
+    H: np.ndarray,
+    R: np.ndarray,
+    consider: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update with the Joseph form P = (I-KH) P (I-KH)' + K R K'.
 
-    Returns (x, P, innovation, innovation covariance)."""
+    consider: boolean mask of states that are not updated (Schmidt-Kalman "consider"
+    states: their gain rows are zero; the Joseph form holds for any gain, so P stays the
+    true error covariance). Returns (x, P, innovation, innovation covariance)."""
     nu = y - hx
     S = H @ P @ H.T + R
     K = np.linalg.solve(S.T, (P @ H.T).T).T
+    if consider is not None:
+        K[consider] = 0.0
     x = x + K @ nu
     IKH = np.eye(P.shape[0]) - K @ H
     P = IKH @ P @ IKH.T + K @ R @ K.T
@@ -50,8 +60,9 @@ def update(
 
 # ----------------------------------------------------------------------------- compiled filter
 @njit(cache=True)
-def _scalar_update(x, P, nu, Hrow, r, PH, K):
-    """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K'."""
+def _scalar_update(x, P, nu, Hrow, r, PH, K, nk):
+    """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K'; states from
+    index nk on are consider states (zero gain)."""
     n = x.shape[0]
     s = r
     # output rows have one or two nonzeros: skip the zero columns
@@ -65,10 +76,10 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K):
     for i in range(n):
         s += Hrow[i] * PH[i]
     for i in range(n):
-        K[i] = PH[i] / s
+        K[i] = PH[i] / s if i < nk else 0.0
         x[i] += K[i] * nu
-    # with the optimal gain the Joseph form reduces to P - K s K' up to rounding; we keep
-    # the full Joseph expression for robustness: P - K PH' - PH K' + K (h P h' + r) K'
+    # the full Joseph expression P - K PH' - PH K' + K (h P h' + r) K' holds for any gain,
+    # so also with the consider states' zero rows (it is not P - K s K' then)
     hph = s - r
     for i in range(n):  # P stays symmetric: compute the upper triangle, mirror it
         for j in range(i, n):
@@ -105,62 +116,118 @@ def _propagate_cov(P, A, Qd, dt, T1, T2, n):
 
 
 FLATLINE_SAMPLES = 120  # identical repeats before a channel counts as stuck
+NE = NX + NYG  # estimator state: the twin state plus one sensor-offset state per group
+NIS_EVERY = 300  # NIS is accumulated every 300 samples: near-independent terms for the chi-square band
 
 
 @njit(cache=True)
-def _loo_residual(c, g, groups, flags, yrow, pos):
+def _group_sums(g, groups, flags, yrow, pos, S):
+    """Moment sums (count, sum t^1..t^4, sum y, t y, t^2 y) over the healthy channels of
+    group g, positions scaled to the house length; S (8,) is overwritten."""
+    S[:] = 0.0
+    for j in range(yrow.shape[0]):
+        if groups[j] == g and not flags[j] and not np.isnan(yrow[j]):
+            _add_moments(S, pos[j] * 0.01, yrow[j], 1.0)
+
+
+@njit(cache=True)
+def _add_moments(S, t, y, sign):
+    S[0] += sign
+    S[1] += sign * t
+    S[2] += sign * t * t
+    S[3] += sign * t * t * t
+    S[4] += sign * t * t * t * t
+    S[5] += sign * y
+    S[6] += sign * t * y
+    S[7] += sign * t * t * y
+
+
+@njit(cache=True)
+def _loo_residual(c, included, S, yrow, pos):
     """Residual of channel c against a smooth profile through the group's other healthy
     channels along the house axis (spatial consistency): a parabola through five or more
     others (tunnel and inlet jets make the profile curved, not straight), else a line
-    through three or four; NaN if fewer than 3 others. Allocation-free (runs per channel
-    per sample): normal equations on positions scaled to the house length, Cramer's rule."""
-    n = 0
-    s0 = s1 = s2 = s3 = s4 = 0.0
-    b0 = b1 = b2 = 0.0
-    for j in range(yrow.shape[0]):
-        if j == c or groups[j] != g or flags[j] or np.isnan(yrow[j]):
-            continue
-        t = pos[j] * 0.01
-        y = yrow[j]
-        n += 1
-        s0 += 1.0
-        s1 += t
-        s2 += t * t
-        s3 += t * t * t
-        s4 += t * t * t * t
-        b0 += y
-        b1 += t * y
-        b2 += t * t * y
+    through three or four; NaN if fewer than 3 others. S holds the group's moment sums
+    (:func:`_group_sums`); channel c's own terms are removed if it is ``included``, so a
+    channel costs O(1) rather than a pass over the group. Normal equations, Cramer's rule."""
+    tc = pos[c] * 0.01
+    yc = yrow[c]
+    w = 1.0 if included else 0.0
+    s0 = S[0] - w
+    s1 = S[1] - w * tc
+    s2 = S[2] - w * tc * tc
+    s3 = S[3] - w * tc * tc * tc
+    s4 = S[4] - w * tc * tc * tc * tc
+    b0 = S[5] - w * yc
+    b1 = S[6] - w * tc * yc
+    b2 = S[7] - w * tc * tc * yc
+    n = int(s0 + 0.5)
     if n < 3:
         return np.nan
-    tc = pos[c] * 0.01
     if n >= 5:
         det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
         if abs(det) > 1e-12:
             a0 = (b0 * (s2 * s4 - s3 * s3) - s1 * (b1 * s4 - s3 * b2) + s2 * (b1 * s3 - s2 * b2)) / det
             a1 = (s0 * (b1 * s4 - s3 * b2) - b0 * (s1 * s4 - s3 * s2) + s2 * (s1 * b2 - b1 * s2)) / det
             a2 = (s0 * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * (s1 * s3 - s2 * s2)) / det
-            return yrow[c] - (a0 + a1 * tc + a2 * tc * tc)
+            return yc - (a0 + a1 * tc + a2 * tc * tc)
     den = s0 * s2 - s1 * s1
     a1 = (s0 * b1 - s1 * b0) / den if den > 1e-12 else 0.0
     a0 = (b0 - a1 * s1) / s0
-    return yrow[c] - (a0 + a1 * tc)
+    return yc - (a0 + a1 * tc)
 
 
 @njit(cache=True)
-def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags, rej, last, same, X_out, every):
+def run_ekf(
+    x,
+    P,
+    U,
+    W,
+    Y,
+    groups,
+    pos,
+    p,
+    Qd,
+    R,
+    R_gate,
+    tau_b,
+    dt,
+    gate,
+    window,
+    stats,
+    flags,
+    rej,
+    last,
+    same,
+    X_out,
+    every,
+    k0,
+):
     """Run the EKF over the samples in ``Y``.
 
-    x, P: state and covariance (updated in place). U (N, NU), W (N, NW): inputs and
-    disturbances; Y (N, n_channels) measurements (NaN = missing); groups, pos
-    (n_channels,): measurement group and position along the house [m] per channel; Qd
-    (NX, NX) process noise per step; R (NYG,) channel variances; gate: threshold in
-    sigmas; window: samples for fault flags. stats (NYG, 3): accumulated NIS, update
-    count, rejections per group. flags, rej: per-channel fault flag and moving share of
-    rejections. last, same: per-channel last value and count of identical repeats (a
-    live sensor's noise exceeds its resolution, so a long flat line means it is stuck).
-    X_out receives the estimate and variances every ``every`` samples. Returns the number
-    of rows written.
+    x (NE,), P (NE, NE): state and covariance (updated in place); the state is the twin
+    state (NX) followed by one offset per measurement group: the slowly varying difference
+    between the group's healthy-sensor mean and the house mean (calibration offsets and
+    where the sensors sit), a first-order Gauss-Markov process with time constant tau_b
+    (NYG,) [s]. The offsets are Schmidt-Kalman consider states: never updated (a
+    sensor mean cannot tell its own offset from the house, and an updated offset would
+    soak up model error), but carried in P, so the house-mean variance stays honest.
+    U (N, NU), W (N, NW): inputs and disturbances; Y (N, n_channels)
+    measurements (NaN = missing); groups, pos (n_channels,): measurement group and
+    position along the house [m] per channel; Qd (NE, NE) process noise per step; R
+    (NYG,) white measurement variance per channel (the group mean enters with R/n);
+    R_gate (NYG,) a channel's total variance about the house mean, for the fault gates;
+    gate: threshold in sigmas; window: samples for fault flags. stats (NYG, 3):
+    accumulated NIS (every NIS_EVERY samples counted from k0, the
+    stream index of Y's first row), its count, rejections per group. flags,
+    rej: per-channel fault flag and moving share of rejections. last, same: per-channel
+    last value and count of identical repeats (a live sensor's noise exceeds its
+    resolution, so a long flat line means it is stuck). X_out receives the estimate and
+    variances every ``every`` samples. Returns the number of rows written.
+
+    The group updates use h and H at the predicted state, with later groups' predicted
+    outputs moved by H dx: sequential scalar updates that equal the one vector update of
+    the standard EKF.
 
     Faults: in groups of four or more channels a channel is rejected when it departs from
     a smooth profile (parabola, or line with few channels) through the others along the
@@ -180,16 +247,24 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
     PH = np.zeros(n)
     K = np.zeros(n)
     Hrow = np.zeros(n)
+    S = np.zeros(8)
     cnt = np.zeros(NYG, dtype=np.int64)
     rows = 0
+    for g in range(NYG):
+        H[g, NX + g] = 1.0
     for k in range(N):
         jacobian_x(x, U[k], W[k], p, A)
         f_into(0.0, x, U[k], W[k], p, fx)
+        for g in range(NYG):
+            A[NX + g, NX + g] = -1.0 / tau_b[g]
+            fx[NX + g] = -x[NX + g] / tau_b[g]
         for i in range(n):
             x[i] += dt * fx[i]
         _propagate_cov(P, A, Qd, dt, T1, T2, n)
         h_into(x, p, hx)
         h_jacobian_into(x, p, H)
+        for g in range(NYG):
+            hx[g] += x[NX + g]
         yrow = Y[k]
         for g in range(NYG):
             cnt[g] = 0
@@ -197,18 +272,16 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
             if not flags[c] and not np.isnan(yrow[c]):
                 cnt[groups[c]] += 1
         for g in range(NYG):
-            s = R[g]
+            s = R_gate[g]
             for i in range(n):
                 hi = H[g, i]
                 if hi != 0.0:
                     for j in range(n):
                         s += hi * P[i, j] * H[g, j]
-            lim = gate * np.sqrt(R[g])
-            other = -1
-            if cnt[g] == 2:
-                for c in range(n_ch):
-                    if groups[c] == g and not flags[c] and not np.isnan(yrow[c]):
-                        other = c if other < 0 else other
+            lim = gate * np.sqrt(R_gate[g])
+            use_loo = cnt[g] >= 3
+            if use_loo:
+                _group_sums(g, groups, flags, yrow, pos, S)
             nu_acc = 0.0
             n_acc = 0.0
             for c in range(n_ch):
@@ -221,8 +294,9 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
                 else:
                     same[c] = 0
                     last[c] = yrow[c]
+                was = flags[c]
                 if cnt[g] >= 4 or (flags[c] and cnt[g] >= 3):
-                    r = _loo_residual(c, g, groups, flags, yrow, pos)
+                    r = _loo_residual(c, not flags[c], S, yrow, pos)
                     bad = (not np.isnan(r)) and abs(r) > 2.0 * lim
                 elif cnt[g] == 2 or (flags[c] and cnt[g] == 1):
                     # a pair cannot outvote itself: the one farther from the prediction loses
@@ -244,6 +318,8 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
                     flags[c] = True
                 elif rej[c] < 0.05:
                     flags[c] = False
+                if use_loo and flags[c] != was:  # later channels see the flag, as the moment sums must
+                    _add_moments(S, pos[c] * 0.01, yrow[c], -1.0 if flags[c] else 1.0)
                 if flags[c] or bad:
                     continue
                 nu_acc += nu
@@ -254,11 +330,17 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
             r = R[g] / n_acc
             for i in range(n):
                 Hrow[i] = H[g, i]
-            s = _scalar_update(x, P, nu_m, Hrow, r, PH, K)
-            stats[g, 0] += nu_m * nu_m / s
-            stats[g, 1] += 1.0
-            h_into(x, p, hx)  # later groups see the updated state
-            h_jacobian_into(x, p, H)
+            s = _scalar_update(x, P, nu_m, Hrow, r, PH, K, NX)
+            if (k0 + k) % NIS_EVERY == 0:
+                stats[g, 0] += nu_m * nu_m / s
+                stats[g, 1] += 1.0
+            for g2 in range(g + 1, NYG):  # later groups: predicted output moved by H dx
+                dh = 0.0
+                for i in range(n):
+                    hi = H[g2, i]
+                    if hi != 0.0:
+                        dh += hi * K[i]
+                hx[g2] += dh * nu_m
         # keep the augmented multipliers physical (projection onto their bounds)
         x[X_MET] = min(max(x[X_MET], 0.3), 3.0)
         x[X_UA] = min(max(x[X_UA], 0.2), 5.0)
@@ -274,7 +356,10 @@ def run_ekf(x, P, U, W, Y, groups, pos, p, Qd, R, dt, gate, window, stats, flags
 
 @dataclass
 class EKF:
-    """Thin stateful wrapper: holds x, P, tuning and fault flags; see :func:`run_ekf`."""
+    """Thin stateful wrapper: holds x, P, tuning and fault flags; see :func:`run_ekf`.
+
+    ``x`` and ``P`` cover the estimator state (NE = NX twin states + NYG sensor offsets);
+    :attr:`state` is the twin's part, what predictions and controllers use."""
 
     x: np.ndarray
     P: np.ndarray
@@ -283,6 +368,8 @@ class EKF:
     R: np.ndarray
     groups: np.ndarray
     pos: np.ndarray | None = None
+    R_gate: np.ndarray | None = None
+    tau_b: np.ndarray | None = None
     dt: float = 1.0
     gate: float = 4.0
     window: int = 300
@@ -291,19 +378,35 @@ class EKF:
     rej: np.ndarray | None = None
     last: np.ndarray | None = None
     same: np.ndarray | None = None
+    samples: int = 0
 
     def __post_init__(self) -> None:
         n = len(self.groups)
+        if self.x.shape != (NE,) or self.P.shape != (NE, NE) or self.Qd.shape != (NE, NE):
+            raise ValueError(f"EKF: x, P and Qd must cover {NE} states (twin {NX} + {NYG} sensor offsets)")
         self.flags = np.zeros(n, dtype=np.bool_) if self.flags is None else self.flags
         self.rej = np.zeros(n) if self.rej is None else self.rej
         self.pos = np.arange(n, dtype=float) if self.pos is None else np.asarray(self.pos, dtype=float)
         self.last = np.full(n, np.nan) if self.last is None else self.last
         self.same = np.zeros(n, dtype=np.int64) if self.same is None else self.same
+        self.R_gate = self.R.copy() if self.R_gate is None else np.asarray(self.R_gate, dtype=float)
+        self.tau_b = np.full(NYG, 6 * 3600.0) if self.tau_b is None else np.asarray(self.tau_b, dtype=float)
+
+    @property
+    def state(self) -> np.ndarray:
+        """The twin state estimate (a view of the first NX entries of x)."""
+        return self.x[:NX]
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """Estimated sensor-mean minus house-mean per group (T °C, RH %, CO2 ppm, NH3 ppm)."""
+        return self.x[NX:]
 
     def run(self, U: np.ndarray, W: np.ndarray, Y: np.ndarray, every: int = 0) -> np.ndarray:
         """Filter a block of samples; returns estimates (and variances) every ``every`` samples."""
+        assert self.R_gate is not None and self.tau_b is not None
         n_out = Y.shape[0] // every if every > 0 else 0
-        X_out = np.zeros((max(n_out, 1), 2 * NX))
+        X_out = np.zeros((max(n_out, 1), 2 * NE))
         rows = run_ekf(
             self.x,
             self.P,
@@ -315,6 +418,8 @@ class EKF:
             self.p,
             self.Qd,
             self.R,
+            self.R_gate,
+            self.tau_b,
             self.dt,
             self.gate,
             self.window,
@@ -325,43 +430,81 @@ class EKF:
             self.same,
             X_out,
             every,
+            self.samples,
         )
+        self.samples += Y.shape[0]
         return X_out[:rows]
 
     def mean_nis(self) -> np.ndarray:
-        """Time-averaged normalised innovation squared per measurement group (1 dof each)."""
+        """Time-averaged normalised innovation squared per measurement group (1 dof each),
+        sampled every NIS_EVERY samples."""
         return self.stats[:, 0] / np.maximum(self.stats[:, 1], 1.0)
 
 
-def default_noise(dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Default tuning (Qd per step, R per channel of each group, P0).
+@dataclass(frozen=True)
+class EkfTuning:
+    """Noise model of the filter: Qd (NE, NE) per step, R (NYG,) white variance per channel,
+    R_gate (NYG,) a channel's variance about the house mean (fault gates), P0 (NE, NE),
+    tau_b (NYG,) offset time constants [s]."""
+
+    Qd: np.ndarray
+    R: np.ndarray
+    R_gate: np.ndarray
+    P0: np.ndarray
+    tau_b: np.ndarray
+
+
+# offset SD per group (T K, RH %, CO2 ppm, NH3 ppm): the mean datasheet calibration offset
+# of the group's sensors combined with where they sit (six climate nodes spread along the
+# house; the two gas sensors mid-house, where a tunnel's concentration gradient crosses
+# the house mean but a side-wall pattern need not)
+OFFSET_SD = (0.12, 0.5, 70.0, 0.45)
+OFFSET_TAU_S = (6 * 3600.0, 6 * 3600.0, 6 * 3600.0, 6 * 3600.0)
+
+
+def default_noise(dt: float = 1.0) -> EkfTuning:
+    """Default tuning.
 
     Q reflects model error of a one-zone model of a six-zone house: air temperature
-    0.01 K/s, structure 0.002 K/s, gases and humidity their sensor-scale drift per
-    second, the multipliers 0.5 %/h (they are parameters, not disturbances), the NH3
-    emission ~3 %/h; the bird weight and the heat residual are not estimated. R is the
-    per-channel variance of a sensor about the house mean (noise, calibration offset and
-    the spread of the zones it samples); the group mean enters with R/n.
+    0.005 K/s, structure 0.002 K/s, CO2 7 ppm/s, NH3 0.02 ppm/s, humidity 0.0045 g/kg/s
+    (the blueprint model's production and removal terms are uncertain by tens of per
+    cent, so the gas states must be free to follow the sensors), the multipliers
+    0.5 %/h (they are parameters, not disturbances), the NH3 emission ~3 %/h; the bird
+    weight and the heat residual are not estimated. Each group's sensor mean differs
+    from the house mean by a slowly varying offset (a
+    Gauss-Markov state, SD ``OFFSET_SD``, time constant ``OFFSET_TAU_S``): the filter
+    cannot see it, so it stays in P, which keeps the reported uncertainty of the house
+    mean honest. R is the white part per channel (noise, turbulence, sensor lag); the
+    group mean enters with R/n. R_gate is the full spread of one channel about the
+    house mean, used by the fault gates.
+
+    Tuned for NIS and NEES near 1 on testbed seeds 1-3 (four January days under the
+    RBC); ``flocktwin consistency`` checks it on held-out seeds.
     """
     from flocktwin.twin import layout as T
 
-    q = np.zeros(NX)
-    q[T.X_TA] = 0.01**2
+    q = np.zeros(NE)
+    q[T.X_TA] = 0.005**2
     q[T.X_TW] = 0.002**2
-    q[T.X_CO2] = 2.0**2
+    q[T.X_CO2] = 7.0**2
     q[T.X_NH3] = 0.02**2
-    q[T.X_W] = 0.002**2
+    q[T.X_W] = 0.0045**2
     q[T.X_M] = 0.0  # weight follows the expected growth curve; only theta_met x m^0.75 is observable
     q[T.X_MET] = 0.005**2 / 3600.0
     q[T.X_UA] = 0.005**2 / 3600.0
     q[T.X_GN] = 0.03**2 / 3600.0
     q[T.X_QD] = 0.0  # heat residual kept in the state for studies; inactive by default (overlaps theta_ua)
     q[T.X_VE] = 0.005**2 / 3600.0
+    sd = np.array(OFFSET_SD)
+    tau = np.array(OFFSET_TAU_S)
+    q[NX:] = 2.0 * sd**2 / tau  # stationary variance sd^2 of the Euler-discretised process
     Qd = np.diag(q * dt)
-    R = np.array([0.2**2, 1.5**2, 20.0**2, 0.5**2])
-    p0 = np.zeros(NX)
+    R = np.array([0.045**2, 0.1**2, 6.0**2, 0.3**2])
+    R_gate = np.array([0.2**2, 1.5**2, 20.0**2, 0.5**2])
+    p0 = np.zeros(NE)
     p0[T.X_TA], p0[T.X_TW], p0[T.X_CO2], p0[T.X_NH3], p0[T.X_W] = 0.5**2, 3.0**2, 200.0**2, 3.0**2, 0.5**2
     p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.0, 0.2**2, 0.3**2, 0.1**2
     p0[T.X_QD] = 0.0
     p0[T.X_VE] = 0.2**2
-    return Qd, R, np.diag(p0)
+    p0[NX:] = sd**2
+    return EkfTuning(Qd=Qd, R=R, R_gate=R_gate, P0=np.diag(p0), tau_b=tau)

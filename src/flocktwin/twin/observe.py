@@ -149,7 +149,16 @@ def start_ekf(obs: Observer, Y: np.ndarray, W: np.ndarray, p: np.ndarray, birds:
     """An EKF with the default tuning, started from the first samples of a stream."""
     from flocktwin.twin.ekf import EKF, default_noise
 
-    Qd, R, P0 = default_noise()
+    tn = default_noise()
+    x = np.concatenate([initial_state(Y, obs.groups, W, p, birds), np.zeros(T.NYG)])
     return EKF(
-        x=initial_state(Y, obs.groups, W, p, birds), P=P0.copy(), p=p, Qd=Qd, R=R, groups=obs.groups, pos=obs.positions
+        x=x,
+        P=tn.P0.copy(),
+        p=p,
+        Qd=tn.Qd,
+        R=tn.R,
+        R_gate=tn.R_gate,
+        tau_b=tn.tau_b,
+        groups=obs.groups,
+        pos=obs.positions,
     )
