@@ -80,11 +80,12 @@ def test_ltv_stage_equals_twin_zoh():
 def _loose(d: StageData) -> StageData:
     inf = np.inf
     N = d.ref.shape[0]
-    d.u_lo[:] = -1e6
-    d.u_hi[:] = 1e6
-    d.rate[:] = 1e6
-    d.t_lo[:], d.t_hi[:] = -inf, inf
-    d.nh3_max[:], d.co2_max[:], d.rh_max[:] = inf, inf, inf
+    # new arrays: the controller shares its constant stage arrays read-only
+    d.u_lo = np.full_like(d.u_lo, -1e6)
+    d.u_hi = np.full_like(d.u_hi, 1e6)
+    d.rate = np.full_like(d.rate, 1e6)
+    d.t_lo, d.t_hi = np.full_like(d.t_lo, -inf), np.full_like(d.t_hi, inf)
+    d.nh3_max, d.co2_max, d.rh_max = (np.full_like(a, inf) for a in (d.nh3_max, d.co2_max, d.rh_max))
     d.flow_min[:] = -1e9
     d.heat_vent_max = 1e9
     d.energy_cost[:] = 0.0
@@ -174,7 +175,7 @@ def test_osqp_assembly_equals_cvxpy_formulation(mpc_ctl):
         else:  # a band and gas limits the house meets: the hard problem is feasible
             d.t_lo[:] = x0[T.X_TA] - 3.0
             d.t_hi[:] = x0[T.X_TA] + 3.0
-            d.co2_max[:] = 5000.0
+            d.co2_max = np.full_like(d.co2_max, 5000.0)  # a new array: the constants are shared read-only
         u_ref, _x_ref, obj = solve_cvxpy(d, x0[PHYS], ctl.u_prev, w, soft=soft)
         for strategy, eps in (("exact_penalty", 1e-6), ("hard_then_soft", 1e-6)):
             mpc = LtvMpc(ctl.N, w, eps=eps, max_iter=400000, strategy=strategy)

@@ -120,6 +120,28 @@ class MPCController(Controller):
         self.plans_received = []
         self.plan_rejections = []
         self.last_solution: MpcSolution | None = None
+        self._static: dict[str, np.ndarray] | None = None  # per-step constants, built on first use
+
+    def _constants(self) -> dict[str, np.ndarray]:
+        """Stage arrays that do not change between steps (read-only, shared by every StageData)."""
+        if self._static is None:
+            N, m, wf = self.N, self.config.mpc, self.ctx.welfare
+            ev = self.p[T.P_VENT_EFF]
+            q = np.array([ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]])
+            c = {
+                "u_lo": np.tile(self.u_lo, (N, 1)),
+                "nh3_max": np.full(N, wf.nh3_max_ppm - m.backoff_nh3_ppm),
+                "co2_max": np.full(N, wf.co2_max_ppm - m.backoff_co2_ppm),
+                "rh_max": np.full(N, wf.rh_max_pct - m.backoff_rh_pct),
+                "rate": np.asarray(m.max_rate_per_step, dtype=float),
+                "flow_coef": q,
+                "vent_share": q / q.sum(),
+                "steps": np.arange(N) + 1.0,
+            }
+            for a in c.values():
+                a.setflags(write=False)
+            self._static = c
+        return self._static
 
     # -- estimation at the sensor rate
     def observe(self, block: Measurements) -> None:
@@ -191,8 +213,8 @@ class MPCController(Controller):
         ltv_stages(Xn, Ubar, W, self.p, dt, self.heater_kw, Ad, Bd, cd, Hrh, rh0)
         # fan flow from the equipment data (air speed and the ventilation floor are about what
         # the fans move; the EKF's theta_vent is about how well that air mixes with the house)
-        ev = self.p[T.P_VENT_EFF]
-        q_sw, q_tu = ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]
+        const = self._constants()
+        q_sw, q_tu = float(const["flow_coef"][0]), float(const["flow_coef"][1])
         ages = t_end / 86400.0
         slope = standards.chill_slope(ages)
         gain = slope * q_tu / self.area
@@ -236,9 +258,9 @@ class MPCController(Controller):
             # transitional ventilation: once the side-wall fans are saturated, a few tunnel
             # fans may run (NH3 and moisture removal in cold weather late in the flock)
             cap = m.transitional_tunnel_max if self.u_prev[Q_SW] >= 0.95 * self.u_hi[Q_SW] else 0.0
-            ramp = self.u_prev[Q_TU] - m.max_rate_per_step[Q_TU] * (np.arange(N) + 1.0)
+            ramp = self.u_prev[Q_TU] - m.max_rate_per_step[Q_TU] * const["steps"]
             u_hi[:, Q_TU] = np.maximum(ramp, cap)
-            u_hi[:, Q_PAD] = np.maximum(self.u_prev[Q_PAD] - m.max_rate_per_step[Q_PAD] * (np.arange(N) + 1.0), 0.0)
+            u_hi[:, Q_PAD] = np.maximum(self.u_prev[Q_PAD] - m.max_rate_per_step[Q_PAD] * const["steps"], 0.0)
         d = StageData(
             Ad=Ad,
             Bd=Bd,
@@ -251,16 +273,16 @@ class MPCController(Controller):
             ref=refs,
             t_lo=lo,
             t_hi=hi,
-            nh3_max=np.full(N, wf.nh3_max_ppm - m.backoff_nh3_ppm),
-            co2_max=np.full(N, wf.co2_max_ppm - m.backoff_co2_ppm),
-            rh_max=np.full(N, wf.rh_max_pct - m.backoff_rh_pct),
-            u_lo=np.tile(self.u_lo, (N, 1)),
+            nh3_max=const["nh3_max"],
+            co2_max=const["co2_max"],
+            rh_max=const["rh_max"],
+            u_lo=const["u_lo"],
             u_hi=u_hi,
-            rate=np.asarray(m.max_rate_per_step, dtype=float),
+            rate=const["rate"],
             energy_cost=cost,
-            flow_coef=np.array([q_sw, q_tu]),
+            flow_coef=const["flow_coef"],
             flow_min=flow_min,
-            vent_share=np.array([q_sw, q_tu]) / (q_sw + q_tu),
+            vent_share=const["vent_share"],
             heat_vent_max=m.heat_vent_sum_max,
         )
         return d, Xn, plan_used

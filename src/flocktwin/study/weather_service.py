@@ -8,10 +8,22 @@ controller never sees the house's state through it.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
-from scipy.signal import lfilter
 
 from flocktwin.testbed.weather import GHI, RH_OUT, T_OUT, Weather
+
+
+@lru_cache(maxsize=8)
+def _ar1_matrix(n: int) -> np.ndarray:
+    """Lower-triangular L with L[i, j] = sqrt(0.19) 0.9^(i-j): the AR(1) filter as one product
+    (a forecast has a dozen to a few hundred points; cheaper than a filter call per issue)."""
+    i = np.arange(n)
+    d = i[:, None] - i[None, :]
+    out = np.where(d >= 0, np.sqrt(1.0 - 0.81) * 0.9 ** np.maximum(d, 0), 0.0)
+    out.setflags(write=False)
+    return out
 
 
 class TestbedWeatherService:
@@ -38,7 +50,7 @@ class TestbedWeatherService:
         sd = np.minimum(0.3 + 0.25 * lead_h, self.day_ahead_sd_c)
         # one smooth error path per issue: AR(1) in lead time
         z = self._rng.normal(0.0, 1.0, t_s.size)
-        e = lfilter([np.sqrt(1 - 0.81)], [1.0, -0.9], z)  # e[k] = 0.9 e[k-1] + sqrt(0.19) z[k]
+        e = _ar1_matrix(t_s.size) @ z  # e[k] = 0.9 e[k-1] + sqrt(0.19) z[k], e[-1] = 0
         out = np.empty((t_s.size, 3))
         out[:, 0] = self._w.at(t_s, T_OUT) + sd * e
         out[:, 1] = np.clip(self._w.at(t_s, RH_OUT) * (1.0 + 0.05 * self._rng.normal()), 5.0, 100.0)
