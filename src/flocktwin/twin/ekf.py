@@ -60,12 +60,13 @@ def update(
 
 # ----------------------------------------------------------------------------- compiled filter
 @njit(cache=True)
-def _scalar_update(x, P, nu, Hrow, r, PH, K, nk):
-    """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K'; states from
-    index nk on are consider states (zero gain)."""
-    n = x.shape[0]
+def _scalar_update(x, P, nu, Hrow, r, PH, K, nk, act):
+    """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K', on the
+    covariance P of the carried states ``act`` (P[i, j] belongs to states act[i], act[j]);
+    states from index nk on are consider states (zero gain)."""
+    n = P.shape[0]
     s = r
-    # output rows have one or two nonzeros: skip the zero columns
+    # output rows have one to three nonzeros: skip the zero columns
     for i in range(n):
         acc = 0.0
         for j in range(n):
@@ -76,8 +77,8 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K, nk):
     for i in range(n):
         s += Hrow[i] * PH[i]
     for i in range(n):
-        K[i] = PH[i] / s if i < nk else 0.0
-        x[i] += K[i] * nu
+        K[i] = PH[i] / s if act[i] < nk else 0.0
+        x[act[i]] += K[i] * nu
     # the full Joseph expression P - K PH' - PH K' + K (h P h' + r) K' holds for any gain,
     # so also with the consider states' zero rows (it is not P - K s K' then)
     hph = s - r
@@ -90,24 +91,21 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K, nk):
 
 
 @njit(cache=True)
-def _propagate_cov(P, A, Qd, dt, T1, T2, n):
+def _propagate_cov(P, nzi, nzk, nza, nnz, Qd, dt, T1, T2, n):
     """P <- F P F' + Q with F = I + A dt, without forming F: P + dt (AP + PA') + dt² A P A'.
 
-    A is sparse (about 30 of 121 entries), so both products loop over its nonzeros only."""
+    A is given by its nnz nonzeros (rows nzi, columns nzk, values nza; about 35 of 169
+    entries), so both products loop over them only."""
     T1[:, :] = 0.0
     T2[:, :] = 0.0
-    for i in range(n):
-        for k in range(n):
-            a = A[i, k]
-            if a != 0.0:
-                for j in range(n):
-                    T1[i, j] += a * P[k, j]  # A P
-    for j in range(n):
-        for k in range(n):
-            a = A[j, k]
-            if a != 0.0:
-                for i in range(n):
-                    T2[i, j] += T1[i, k] * a  # (A P) A'
+    for e in range(nnz):
+        i, k, a = nzi[e], nzk[e], nza[e]
+        for j in range(n):
+            T1[i, j] += a * P[k, j]  # A P (row i of T1 from row k of P)
+    for e in range(nnz):
+        j, k, a = nzi[e], nzk[e], nza[e]
+        for i in range(n):
+            T2[i, j] += T1[i, k] * a  # (A P) A'
     for i in range(n):
         for j in range(i, n):
             v = P[i, j] + dt * (T1[i, j] + T1[j, i]) + dt * dt * T2[i, j] + Qd[i, j]
@@ -202,10 +200,14 @@ def run_ekf(
     X_out,
     every,
     k0,
+    act,
 ):
     """Run the EKF over the samples in ``Y``.
 
-    x (NE,), P (NE, NE): state and covariance (updated in place); the state is the twin
+    x (NE,): state; P (na, na): covariance of the carried states ``act`` (na,), both
+    updated in place. States outside ``act`` have zero variance and no process noise and
+    nothing else depends on them in the dynamics (the bird weight follows the growth
+    table; the heat residual is held), so leaving them out is exact. The state is the twin
     state (NX) followed by one offset per measurement group: the slowly varying difference
     between the group's healthy-sensor mean and the house mean (calibration offsets and
     where the sensors sit), a first-order Gauss-Markov process with time constant tau_b
@@ -214,7 +216,7 @@ def run_ekf(
     soak up model error), but carried in P, so the house-mean variance stays honest.
     U (N, NU), W (N, NW): inputs and disturbances; Y (N, n_channels)
     measurements (NaN = missing); groups, pos (n_channels,): measurement group and
-    position along the house [m] per channel; Qd (NE, NE) process noise per step; R
+    position along the house [m] per channel; Qd (na, na) process noise per step; R
     (NYG,) white measurement variance per channel (the group mean enters with R/n);
     R_gate (NYG,) a channel's total variance about the house mean, for the fault gates;
     gate: threshold in sigmas; window: samples for fault flags. stats (NYG, 3):
@@ -237,34 +239,50 @@ def run_ekf(
     """
     n_ch = Y.shape[1]
     N = Y.shape[0]
-    n = x.shape[0]
-    A = np.zeros((n, n))
+    nf = x.shape[0]
+    n = act.shape[0]
+    A = np.zeros((nf, nf))
     T1 = np.zeros((n, n))
     T2 = np.zeros((n, n))
-    fx = np.zeros(n)
+    fx = np.zeros(nf)
     hx = np.zeros(NYG)
+    Hf = np.zeros((NYG, nf))
     H = np.zeros((NYG, n))
     PH = np.zeros(n)
     K = np.zeros(n)
     Hrow = np.zeros(n)
     S = np.zeros(8)
+    nzi = np.zeros(n * n, dtype=np.int64)
+    nzk = np.zeros(n * n, dtype=np.int64)
+    nza = np.zeros(n * n)
     cnt = np.zeros(NYG, dtype=np.int64)
     rows = 0
     for g in range(NYG):
-        H[g, NX + g] = 1.0
+        Hf[g, NX + g] = 1.0
     for k in range(N):
         jacobian_x(x, U[k], W[k], p, A)
         f_into(0.0, x, U[k], W[k], p, fx)
         for g in range(NYG):
             A[NX + g, NX + g] = -1.0 / tau_b[g]
             fx[NX + g] = -x[NX + g] / tau_b[g]
-        for i in range(n):
+        for i in range(nf):
             x[i] += dt * fx[i]
-        _propagate_cov(P, A, Qd, dt, T1, T2, n)
+        nnz = 0
+        for i in range(n):
+            for j in range(n):
+                a = A[act[i], act[j]]
+                if a != 0.0:
+                    nzi[nnz] = i
+                    nzk[nnz] = j
+                    nza[nnz] = a
+                    nnz += 1
+        _propagate_cov(P, nzi, nzk, nza, nnz, Qd, dt, T1, T2, n)
         h_into(x, p, hx)
-        h_jacobian_into(x, p, H)
+        h_jacobian_into(x, p, Hf)
         for g in range(NYG):
             hx[g] += x[NX + g]
+            for i in range(n):
+                H[g, i] = Hf[g, act[i]]
         yrow = Y[k]
         for g in range(NYG):
             cnt[g] = 0
@@ -330,7 +348,7 @@ def run_ekf(
             r = R[g] / n_acc
             for i in range(n):
                 Hrow[i] = H[g, i]
-            s = _scalar_update(x, P, nu_m, Hrow, r, PH, K, NX)
+            s = _scalar_update(x, P, nu_m, Hrow, r, PH, K, NX, act)
             if (k0 + k) % NIS_EVERY == 0:
                 stats[g, 0] += nu_m * nu_m / s
                 stats[g, 1] += 1.0
@@ -347,9 +365,10 @@ def run_ekf(
         x[X_GN] = max(x[X_GN], 0.0)
         x[X_VE] = min(max(x[X_VE], 0.3), 3.0)
         if every > 0 and (k + 1) % every == 0 and rows < X_out.shape[0]:
-            for i in range(n):
+            for i in range(nf):
                 X_out[rows, i] = x[i]
-                X_out[rows, n + i] = P[i, i]
+            for i in range(n):
+                X_out[rows, nf + act[i]] = P[i, i]
             rows += 1
     return rows
 
@@ -392,6 +411,13 @@ class EKF:
         self.R_gate = self.R.copy() if self.R_gate is None else np.asarray(self.R_gate, dtype=float)
         self.tau_b = np.full(NYG, 6 * 3600.0) if self.tau_b is None else np.asarray(self.tau_b, dtype=float)
 
+    def carried(self) -> np.ndarray:
+        """Indices of the states carried in the covariance: nonzero variance or process noise
+        (the others stay exactly zero; see :func:`run_ekf`)."""
+        d = (np.diag(self.P) != 0.0) | (np.diag(self.Qd) != 0.0)
+        d |= np.any(self.P != 0.0, axis=0)
+        return np.nonzero(d)[0].astype(np.int64)
+
     @property
     def state(self) -> np.ndarray:
         """The twin state estimate (a view of the first NX entries of x)."""
@@ -407,16 +433,19 @@ class EKF:
         assert self.R_gate is not None and self.tau_b is not None
         n_out = Y.shape[0] // every if every > 0 else 0
         X_out = np.zeros((max(n_out, 1), 2 * NE))
+        act = self.carried()
+        Pc = np.ascontiguousarray(self.P[np.ix_(act, act)])
+        Qc = np.ascontiguousarray(self.Qd[np.ix_(act, act)])
         rows = run_ekf(
             self.x,
-            self.P,
+            Pc,
             np.ascontiguousarray(U),
             np.ascontiguousarray(W),
             np.ascontiguousarray(Y),
             self.groups,
             self.pos,
             self.p,
-            self.Qd,
+            Qc,
             self.R,
             self.R_gate,
             self.tau_b,
@@ -431,7 +460,9 @@ class EKF:
             X_out,
             every,
             self.samples,
+            act,
         )
+        self.P[np.ix_(act, act)] = Pc
         self.samples += Y.shape[0]
         return X_out[:rows]
 
