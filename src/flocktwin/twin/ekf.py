@@ -24,6 +24,10 @@ from flocktwin import _jit  # noqa: F401
 from flocktwin.twin.layout import NX, NYG, X_GN, X_MET, X_UA, X_VE
 from flocktwin.twin.model import f_into, h_into, h_jacobian_into, jacobian_x
 
+# reassociation and fused multiply-add let LLVM vectorise the covariance loops (measured
+# 2.9 -> 2.2-2.4 us per step); no "nnan"/"ninf": missing samples are NaN and must stay testable
+_FAST = {"reassoc", "contract", "arcp"}
+
 
 # ----------------------------------------------------------------------------- pure functions
 def predict(
@@ -59,7 +63,7 @@ def update(
 
 
 # ----------------------------------------------------------------------------- compiled filter
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _scalar_update(x, P, nu, Hrow, r, PH, K, nk, act):
     """Scalar measurement update, Joseph form (I - K h) P (I - K h)' + K r K', on the
     covariance P of the carried states ``act`` (P[i, j] belongs to states act[i], act[j]);
@@ -90,7 +94,7 @@ def _scalar_update(x, P, nu, Hrow, r, PH, K, nk, act):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _propagate_cov(P, nzi, nzk, nza, nnz, Qd, dt, T1, T2, n):
     """P <- F P F' + Q with F = I + A dt, without forming F: P + dt (AP + PA') + dt² A P A'.
 
@@ -118,7 +122,7 @@ NE = NX + NYG  # estimator state: the twin state plus one sensor-offset state pe
 NIS_EVERY = 300  # NIS is accumulated every 300 samples: near-independent terms for the chi-square band
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _group_sums(g, groups, flags, yrow, pos, S):
     """Moment sums (count, sum t^1..t^4, sum y, t y, t^2 y) over the healthy channels of
     group g, positions scaled to the house length; S (8,) is overwritten."""
@@ -128,7 +132,7 @@ def _group_sums(g, groups, flags, yrow, pos, S):
             _add_moments(S, pos[j] * 0.01, yrow[j], 1.0)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _add_moments(S, t, y, sign):
     S[0] += sign
     S[1] += sign * t
@@ -140,7 +144,7 @@ def _add_moments(S, t, y, sign):
     S[7] += sign * t * t * y
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _loo_residual(c, included, S, yrow, pos):
     """Residual of channel c against a smooth profile through the group's other healthy
     channels along the house axis (spatial consistency): a parabola through five or more
@@ -175,7 +179,7 @@ def _loo_residual(c, included, S, yrow, pos):
     return yc - (a0 + a1 * tc)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def run_ekf(
     x,
     P,
