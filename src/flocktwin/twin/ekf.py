@@ -402,6 +402,8 @@ class EKF:
     last: np.ndarray | None = None
     same: np.ndarray | None = None
     samples: int = 0
+    _act: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    _flat: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.groups)
@@ -437,9 +439,14 @@ class EKF:
         assert self.R_gate is not None and self.tau_b is not None
         n_out = Y.shape[0] // every if every > 0 else 0
         X_out = np.zeros((max(n_out, 1), 2 * NE))
-        act = self.carried()
-        Pc = np.ascontiguousarray(self.P[np.ix_(act, act)])
-        Qc = np.ascontiguousarray(self.Qd[np.ix_(act, act)])
+        if self._flat is None:  # the carried states, fixed at the first run
+            act = self.carried()
+            self._act = act
+            self._flat = (act[:, None] * self.P.shape[1] + act[None, :]).ravel()
+        act, flat = self._act, self._flat
+        na = act.size
+        Pc = self.P.take(flat).reshape(na, na)
+        Qc = self.Qd.take(flat).reshape(na, na)
         rows = run_ekf(
             self.x,
             Pc,
@@ -466,7 +473,7 @@ class EKF:
             self.samples,
             act,
         )
-        self.P[np.ix_(act, act)] = Pc
+        self.P.put(flat, Pc)
         self.samples += Y.shape[0]
         return X_out[:rows]
 

@@ -12,22 +12,24 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 
+from flocktwin import _jit  # noqa: F401  (numba cache placement)
 from flocktwin.config.models import HouseConfig
 from flocktwin.twin import layout as T
 from flocktwin.twin.params import ross_weight_table
 
 
-def humidity_ratio_g_kg(t_c: np.ndarray, rh_pct: np.ndarray, p_pa: float) -> np.ndarray:
-    """Humidity ratio from T and RH (Magnus saturation pressure). [g/kg]"""
+@njit(cache=True)
+def _humidity_ratio(t_c, rh_pct, p_pa):
     ps = 610.94 * np.exp(17.625 * t_c / (t_c + 243.04))
     pw = 0.01 * rh_pct * ps
     return 621.945 * pw / (p_pa - pw)
 
 
-def wet_bulb_stull(t_c: np.ndarray, rh_pct: np.ndarray) -> np.ndarray:
-    """Wet-bulb temperature, Stull (2011) J. Appl. Meteor. Climatol. 50:2267 (±0.3 K). [°C]"""
-    rh = np.clip(rh_pct, 5.0, 99.0)
+@njit(cache=True)
+def _wet_bulb(t_c, rh_pct):
+    rh = min(max(rh_pct, 5.0), 99.0)
     return (
         t_c * np.arctan(0.151977 * np.sqrt(rh + 8.313659))
         + np.arctan(t_c + rh)
@@ -35,6 +37,65 @@ def wet_bulb_stull(t_c: np.ndarray, rh_pct: np.ndarray) -> np.ndarray:
         + 0.00391838 * rh**1.5 * np.arctan(0.023101 * rh)
         - 4.686035
     )
+
+
+@njit(cache=True)
+def _map2(fn_id, a, b, p_pa, out):
+    for i in range(a.shape[0]):
+        out[i] = _humidity_ratio(a[i], b[i], p_pa) if fn_id == 0 else _wet_bulb(a[i], b[i])
+
+
+def _apply(fn_id: int, t_c: np.ndarray, rh_pct: np.ndarray, p_pa: float) -> np.ndarray:
+    t = np.asarray(t_c, dtype=float)
+    rh = np.asarray(rh_pct, dtype=float)
+    t, rh = np.broadcast_arrays(t, rh)
+    out = np.empty(t.size)
+    _map2(fn_id, np.ascontiguousarray(t).ravel(), np.ascontiguousarray(rh).ravel(), float(p_pa), out)
+    return out.reshape(t.shape)
+
+
+def humidity_ratio_g_kg(t_c: np.ndarray, rh_pct: np.ndarray, p_pa: float) -> np.ndarray:
+    """Humidity ratio from T and RH (Magnus saturation pressure). [g/kg]"""
+    return _apply(0, t_c, rh_pct, p_pa)
+
+
+def wet_bulb_stull(t_c: np.ndarray, rh_pct: np.ndarray) -> np.ndarray:
+    """Wet-bulb temperature, Stull (2011) J. Appl. Meteor. Climatol. 50:2267 (±0.3 K). [°C]"""
+    return _apply(1, t_c, rh_pct, 0.0)
+
+
+@njit(cache=True)
+def _arrays_into(v, ci, ych, ghi, dark_hours, dark_factor, p_pa, U, W, Y):
+    """One pass over the samples: U, W and Y of :meth:`Observer.arrays`. ci: columns of
+    the five positions, outdoor T and RH, age and lights; ych: the climate/gas channels."""
+    t_last, rh_last = 5.0, 70.0  # a lost outdoor sensor holds its last good value
+    for k in range(v.shape[0]):
+        U[k, T.U_SW] = v[k, ci[0]] / 100.0
+        U[k, T.U_TU] = v[k, ci[1]] / 100.0
+        U[k, T.U_IN] = v[k, ci[2]] / 100.0
+        U[k, T.U_HT] = v[k, ci[3]]
+        U[k, T.U_PAD] = v[k, ci[4]] / 100.0
+        t_out = v[k, ci[5]]
+        rh_out = v[k, ci[6]]
+        if np.isfinite(t_out):
+            t_last = t_out
+        if np.isfinite(rh_out):
+            rh_last = rh_out
+        W[k, T.W_TOUT] = t_last
+        W[k, T.W_WOUT] = _humidity_ratio(t_last, rh_last, p_pa)
+        W[k, T.W_TWB] = _wet_bulb(t_last, rh_last)
+        W[k, T.W_GHI] = ghi[k]
+        age = v[k, ci[7]]
+        W[k, T.W_AGE] = age
+        dh = dark_hours[min(max(int(age), 0), 70)]
+        mean = ((24.0 - dh) + dh * dark_factor) / 24.0
+        W[k, T.W_ACT] = (1.0 if v[k, ci[8]] > 0.5 else dark_factor) / mean
+        for j in range(ych.shape[0]):
+            Y[k, j] = v[k, ych[j]]
+
+
+_ARRAY_COLUMNS = ("pos_fan_sidewall", "pos_fan_tunnel", "pos_inlet", "pos_heater", "pos_pad", "t_out", "rh_out")
+_ARRAY_COLUMNS += ("age_days", "lights")
 
 
 @dataclass(frozen=True)
@@ -80,50 +141,30 @@ class Observer:
     def arrays(
         self, names: Sequence[str], values: np.ndarray, ghi: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(U, W, Y) for the samples ``values`` (rows) with columns ``names``."""
-        col = _columns(tuple(names))
-        v = values
+        """(U, W, Y) for the samples ``values`` (rows) with columns ``names``.
+
+        A lost outdoor T or RH sample holds the last good one of the block (5 °C / 70 %
+        before any), because the twin needs a disturbance."""
+        ci, ych = _column_indices(tuple(names), self.channels)
+        v = np.ascontiguousarray(values, dtype=float)
         n = v.shape[0]
         U = np.zeros((n, T.NU))
-        U[:, T.U_SW] = v[:, col["pos_fan_sidewall"]] / 100.0
-        U[:, T.U_TU] = v[:, col["pos_fan_tunnel"]] / 100.0
-        U[:, T.U_IN] = v[:, col["pos_inlet"]] / 100.0
-        U[:, T.U_HT] = v[:, col["pos_heater"]]
-        U[:, T.U_PAD] = v[:, col["pos_pad"]] / 100.0
-        t_out = v[:, col["t_out"]]
-        rh_out = v[:, col["rh_out"]]
-        # a lost outdoor sensor holds its last good value (the twin needs a disturbance)
-        t_out = _ffill(t_out, 5.0)
-        rh_out = _ffill(rh_out, 70.0)
         W = np.zeros((n, T.NW))
-        W[:, T.W_TOUT] = t_out
-        W[:, T.W_WOUT] = humidity_ratio_g_kg(t_out, rh_out, self.p_pa)
-        W[:, T.W_TWB] = wet_bulb_stull(t_out, rh_out)
-        W[:, T.W_GHI] = ghi
-        age = v[:, col["age_days"]]
-        W[:, T.W_AGE] = age
-        dh = self.dark_hours[np.clip(age.astype(int), 0, 70)]
-        mean = ((24.0 - dh) + dh * self.dark_factor) / 24.0
-        W[:, T.W_ACT] = np.where(v[:, col["lights"]] > 0.5, 1.0, self.dark_factor) / mean
-        Y = v[:, [col[c] for c in self.channels]]
+        Y = np.empty((n, ych.size))
+        g = np.ascontiguousarray(np.broadcast_to(np.asarray(ghi, dtype=float), (n,)))
+        _arrays_into(v, ci, ych, g, self.dark_hours, float(self.dark_factor), float(self.p_pa), U, W, Y)
         return U, W, Y
 
 
 @lru_cache(maxsize=16)
-def _columns(names: tuple[str, ...]) -> dict[str, int]:
-    return {n: i for i, n in enumerate(names)}
-
-
-def _ffill(a: np.ndarray, default: float) -> np.ndarray:
-    out = a.copy()
-    bad = ~np.isfinite(out)
-    if not bad.any():
-        return out
-    idx = np.where(~bad, np.arange(len(out)), 0)
-    np.maximum.accumulate(idx, out=idx)
-    out = out[idx]
-    out[~np.isfinite(out)] = default
-    return out
+def _column_indices(names: tuple[str, ...], channels: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    col = {n: i for i, n in enumerate(names)}
+    missing = [c for c in _ARRAY_COLUMNS + channels if c not in col]
+    if missing:
+        raise KeyError(f"measurement stream lacks {missing}")
+    ci = np.array([col[c] for c in _ARRAY_COLUMNS], dtype=np.int64)
+    ych = np.array([col[c] for c in channels], dtype=np.int64)
+    return ci, ych
 
 
 def initial_state(Y: np.ndarray, groups: np.ndarray, W: np.ndarray, p: np.ndarray, birds: float) -> np.ndarray:
