@@ -20,8 +20,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from flocktwin import standards
+from flocktwin import _jit, standards  # noqa: F401  (_jit: numba cache placement)
 from flocktwin.config.control import ControlConfig
 from flocktwin.control.base import Controller, ControllerContext, ControllerError
 from flocktwin.control.ltv import NUQ, NXR, PHYS, Q_HT, Q_PAD, Q_SW, Q_TU, ltv_stages, nominal_path
@@ -52,6 +53,93 @@ class SolveRecord:
     slack_rh_pct: float
     reference_c: float
     plan_used: bool
+
+
+def _tables() -> np.ndarray:
+    """The stored curves as one padded array for :func:`_schedule`: rows (x, y) of the Ross
+    target, SKOV chill factor, Ross weight and Aviagen minimum ventilation tables."""
+    pairs = [
+        (standards.TARGET_DAYS, standards.TARGET_C),
+        (standards.CHILL_DAYS, standards.CHILL_FACTOR),
+        (standards.WEIGHT_DAYS, standards.WEIGHT_KG),
+        (standards.MINVENT_KG, standards.MINVENT_M3_H),
+    ]
+    n = max(len(x) for x, _ in pairs)
+    out = np.full((4, 3, n), np.nan)
+    for i, (x, y) in enumerate(pairs):
+        out[i, 0, : len(x)] = x
+        out[i, 1, : len(y)] = y
+        out[i, 2, 0] = len(x)
+    return out
+
+
+@njit(cache=True)
+def _interp(tab, i, v):
+    n = int(tab[i, 2, 0])
+    return np.interp(v, tab[i, 0, :n], tab[i, 1, :n])
+
+
+@njit(cache=True)
+def _schedule(
+    t_s,
+    dt,
+    N,
+    u_tu,
+    q_sw,
+    q_tu,
+    area,
+    tab,
+    fixed,
+    band_lo,
+    band_hi,
+    backoff,
+    peak_a,
+    peak_b,
+    el_peak,
+    el_off,
+    fuel,
+    p_sw,
+    p_tu,
+    p_pump,
+    heater_kw,
+    birds,
+    vent_frac,
+    q_leak,
+    flow_cap,
+):
+    """Per-stage schedule of one MPC step (compiled: a dozen small array operations per
+    step add up over 12,096 steps a cycle): wind-chill slope, gain and activity, the Ross
+    target and the welfare band with its back-off, the energy price per input and the
+    ventilation floor. Stage k ends at t_s + (k+1) dt; prices are taken at its middle."""
+    slope = np.empty(N)
+    gain = np.empty(N)
+    active = np.empty(N)
+    target = np.empty(N)
+    lo = np.empty(N)
+    hi = np.empty(N)
+    cost = np.zeros((N, NUQ))
+    flow_min = np.empty(N)
+    step_h = dt / 3600.0
+    for k in range(N):
+        age = (t_s + dt * (k + 1.0)) / 86400.0
+        slope[k] = 2.0 * _interp(tab, 1, age) / 3.0  # standards.chill_slope
+        gain[k] = slope[k] * q_tu / area
+        active[k] = 1.0 if u_tu[k] * q_tu / area > 0.05 else 0.0
+        target[k] = _interp(tab, 0, age)
+        if fixed:
+            lo[k], hi[k] = band_lo + backoff, band_hi - backoff
+        else:
+            lo[k], hi[k] = target[k] + band_lo + backoff, target[k] + band_hi - backoff
+        hour = ((t_s + dt * (k + 0.5)) / 3600.0) % 24.0
+        peak = (hour >= peak_a and hour < peak_b) if peak_a <= peak_b else (hour >= peak_a or hour < peak_b)
+        el = el_peak if peak else el_off
+        cost[k, Q_SW] = el * p_sw * step_h
+        cost[k, Q_TU] = el * p_tu * step_h
+        cost[k, Q_HT] = fuel * heater_kw * step_h
+        cost[k, Q_PAD] = el * p_pump * step_h
+        q_min = _interp(tab, 3, _interp(tab, 2, age)) * birds / 3600.0
+        flow_min[k] = min(max(vent_frac * q_min - q_leak, 0.0), flow_cap)
+    return slope, gain, active, target, lo, hi, cost, flow_min
 
 
 class MPCController(Controller):
@@ -137,6 +225,7 @@ class MPCController(Controller):
                 "flow_coef": q,
                 "vent_share": q / q.sum(),
                 "steps": np.arange(N) + 1.0,
+                "tables": _tables(),
             }
             for a in c.values():
                 a.setflags(write=False)
@@ -215,18 +304,38 @@ class MPCController(Controller):
         # the fans move; the EKF's theta_vent is about how well that air mixes with the house)
         const = self._constants()
         q_sw, q_tu = float(const["flow_coef"][0]), float(const["flow_coef"][1])
-        ages = t_end / 86400.0
-        slope = standards.chill_slope(ages)
-        gain = slope * q_tu / self.area
-        active = (Ubar[:, Q_TU] * q_tu / self.area > 0.05).astype(float)
-        target = np.interp(ages, standards.TARGET_DAYS, standards.TARGET_C)
         wf = self.ctx.welfare
-        if wf.tnz_mode == "fixed":
-            lo = np.full(N, float(wf.fixed_band_c[0]))
-            hi = np.full(N, float(wf.fixed_band_c[1]))
-        else:
-            lo, hi = target - wf.tnz_below_k, target + wf.tnz_above_k
-        lo, hi = lo + m.backoff_temp_k, hi - m.backoff_temp_k
+        tariff = self.config.tariff
+        a, b = tariff.peak_hours
+        fixed = wf.tnz_mode == "fixed"
+        sch = _schedule(
+            t_s,
+            dt,
+            N,
+            Ubar[:, Q_TU].copy(),
+            q_sw,
+            q_tu,
+            self.area,
+            const["tables"],
+            fixed,
+            float(wf.fixed_band_c[0]) if fixed else float(-wf.tnz_below_k),
+            float(wf.fixed_band_c[1]) if fixed else float(wf.tnz_above_k),
+            m.backoff_temp_k,
+            float(a),
+            float(b),
+            tariff.electricity_peak_per_kwh,
+            tariff.electricity_per_kwh,
+            tariff.fuel_per_kwh_heat,
+            self.power_kw[0],
+            self.power_kw[1],
+            self.pump_kw,
+            self.heater_kw,
+            float(self.birds),
+            m.min_vent_fraction,
+            float(self.p[T.P_QLEAK]),
+            0.9 * (q_sw * self.u_hi[Q_SW] + q_tu * self.u_hi[Q_TU]),
+        )
+        slope, gain, active, target, lo, hi, cost, flow_min = sch
         plan_used = self.plan is not None and self.plan.covers(float(t_end[0]))
         if plan_used:
             assert self.plan is not None
@@ -235,21 +344,6 @@ class MPCController(Controller):
         else:
             ref = target
         refs = np.minimum(np.maximum(ref, lo), hi)
-        hours = (t_mid / 3600.0) % 24.0
-        tariff = self.config.tariff
-        a, b = tariff.peak_hours
-        peak = (hours >= a) & (hours < b) if a <= b else ((hours >= a) | (hours < b))
-        el = np.where(peak, tariff.electricity_peak_per_kwh, tariff.electricity_per_kwh)
-        step_h = dt / 3600.0
-        cost = np.zeros((N, NUQ))
-        cost[:, Q_SW] = el * self.power_kw[0] * step_h
-        cost[:, Q_TU] = el * self.power_kw[1] * step_h
-        cost[:, Q_HT] = tariff.fuel_per_kwh_heat * self.heater_kw * step_h
-        cost[:, Q_PAD] = el * self.pump_kw * step_h
-        bw = np.interp(ages, standards.WEIGHT_DAYS, standards.WEIGHT_KG)
-        q_min = np.interp(bw, standards.MINVENT_KG, standards.MINVENT_M3_H) * self.birds / 3600.0
-        flow_min = np.maximum(m.min_vent_fraction * q_min - self.p[T.P_QLEAK], 0.0)
-        flow_min = np.minimum(flow_min, 0.9 * (q_sw * self.u_hi[Q_SW] + q_tu * self.u_hi[Q_TU]))
         u_hi = np.tile(self.u_hi, (N, 1))
         tgt = standards.target_temperature(t_s / 86400.0)
         hot = x0[T.X_TA] > standards.welfare_band(self.ctx.welfare, t_s / 86400.0)[1]

@@ -10,6 +10,7 @@ pvlib's solar position and isotropic-sky transposition.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import logging
 import os
 from dataclasses import dataclass
@@ -64,8 +65,14 @@ class Weather:
 
     def at(self, t_s: np.ndarray | float, column: int) -> np.ndarray:
         """Linear interpolation of one column at times t_s [s after placement]."""
-        k = np.arange(self.hours) * 3600.0
-        return np.interp(t_s, k, self.hourly[:, column])
+        grid, cols = self._interp_data
+        return np.interp(t_s, grid, cols[column])
+
+    @functools.cached_property
+    def _interp_data(self) -> tuple[np.ndarray, np.ndarray]:
+        # the hour grid and contiguous columns, built once (at() runs several times per
+        # controller step; rebuilding and copying them each call cost more than the interpolation)
+        return np.arange(self.hours) * 3600.0, np.ascontiguousarray(self.hourly.T)
 
     def frame(self) -> pd.DataFrame:
         idx = pd.Timestamp(self.start) + pd.to_timedelta(np.arange(self.hours), unit="h")
