@@ -244,6 +244,101 @@ def _csc_data(slot: np.ndarray, vals: np.ndarray, nnz: int) -> np.ndarray:
     return np.bincount(slot, weights=vals, minlength=nnz)
 
 
+@njit(cache=True)
+def _vectors_into(
+    N,
+    q_temp,
+    r_rate,
+    slack_linear,
+    energy_cost,
+    u_prev,
+    chill_gain,
+    chill_active,
+    chill_offset,
+    ref,
+    cd,
+    Ad,
+    x0,
+    u_lo,
+    u_hi,
+    rate,
+    t_lo,
+    t_hi,
+    nh3_max,
+    co2_max,
+    rh_max,
+    rh0,
+    heat_vent_max,
+    flow_min,
+    soft,
+    q,
+    lo,
+    hi,
+):
+    """q, l and u of the QP in the row order of :func:`_a_triplets` (compiled: dozens of
+    small array operations per step otherwise)."""
+    nu_all = NUQ * N
+    nx_all = NXR * N
+    inf = np.inf
+    for k in range(N):
+        c = chill_gain[k] * chill_active[k]
+        c0 = chill_offset[k] * chill_active[k]
+        lin = 2.0 * q_temp * (c0 - ref[k])
+        for j in range(NUQ):
+            v = energy_cost[k, j]
+            if k == 0:
+                v -= 2.0 * r_rate * u_prev[j]
+            if j == Q_TU:
+                v += -c * lin
+            q[NUQ * k + j] = v
+        for i in range(NXR):
+            q[nu_all + NXR * k + i] = lin if i == R_TA else 0.0
+    for i in range(nu_all + nx_all, q.shape[0]):
+        q[i] = slack_linear
+    # dynamics rows (equalities), x_0 moved to the bounds
+    for k in range(N):
+        for i in range(NXR):
+            v = -cd[k, i]
+            if k == 0:
+                for j in range(NXR):
+                    v -= Ad[0, i, j] * x0[j]
+            lo[NXR * k + i] = v
+            hi[NXR * k + i] = v
+    r = nx_all
+    for k in range(N):  # input bounds
+        for j in range(NUQ):
+            lo[r + NUQ * k + j] = u_lo[k, j]
+            hi[r + NUQ * k + j] = u_hi[k, j]
+    r += nu_all
+    for k in range(N):  # rate limits
+        for j in range(NUQ):
+            base = u_prev[j] if k == 0 else 0.0
+            lo[r + NUQ * k + j] = base - rate[j]
+            hi[r + NUQ * k + j] = base + rate[j]
+    r += nu_all
+    for k in range(N):  # welfare rows
+        c0 = chill_offset[k] * chill_active[k]
+        b = r + NWR * k
+        lo[b + 0], hi[b + 0] = t_lo[k], inf
+        lo[b + 1], hi[b + 1] = t_lo[k] - chill_offset[k], inf
+        lo[b + 2], hi[b + 2] = -inf, t_hi[k] - c0
+        lo[b + 3], hi[b + 3] = -inf, nh3_max[k]
+        lo[b + 4], hi[b + 4] = -inf, co2_max[k]
+        lo[b + 5], hi[b + 5] = -inf, rh_max[k] - rh0[k]
+    r += NWR * N
+    for i in range(NS * N):  # slack bounds
+        lo[r + i] = 0.0
+        hi[r + i] = inf if soft else 0.0
+    r += NS * N
+    for k in range(N):  # heating + ventilation share
+        lo[r + k] = -inf
+        hi[r + k] = heat_vent_max
+    r += N
+    for k in range(N):  # ventilation floor
+        lo[r + k] = flow_min[k]
+        hi[r + k] = inf
+
+
 class LtvMpc:
     """The QP of one MPC step, kept in an OSQP workspace across steps."""
 
@@ -331,55 +426,40 @@ class LtvMpc:
 
     def vectors(self, d: StageData, x0: np.ndarray, u_prev: np.ndarray, soft: bool) -> tuple[np.ndarray, ...]:
         """(q, l, u) of the QP."""
-        N, w = self.N, self.w
-        nu_all, nx_all = NUQ * N, NXR * N
         q = np.zeros(self.nz)
-        qu = d.energy_cost.copy()
-        qu[0] -= 2.0 * w.r_rate * u_prev
-        c = d.chill_gain * d.chill_active
-        c0 = d.chill_offset * d.chill_active
-        lin = 2.0 * w.q_temp * (c0 - d.ref)
-        qu[:, Q_TU] += -c * lin
-        q[:nu_all] = qu.ravel()
-        q[nu_all + R_TA : nu_all + nx_all : NXR] = lin
-        q[nu_all + nx_all :] = w.slack_linear
         lo = np.empty(self.m)
         hi = np.empty(self.m)
-        r = 0
-        dyn = -d.cd.copy()
-        dyn[0] -= d.Ad[0] @ x0
-        lo[: NXR * N] = dyn.ravel()
-        hi[: NXR * N] = dyn.ravel()
-        r = NXR * N
-        lo[r : r + nu_all] = d.u_lo.ravel()
-        hi[r : r + nu_all] = d.u_hi.ravel()
-        r += nu_all
-        rl = np.tile(-d.rate, (N, 1))
-        rh = np.tile(d.rate, (N, 1))
-        rl[0] += u_prev
-        rh[0] += u_prev
-        lo[r : r + nu_all] = rl.ravel()
-        hi[r : r + nu_all] = rh.ravel()
-        r += nu_all
-        wl = np.full((N, NWR), -np.inf)
-        wh = np.full((N, NWR), np.inf)
-        wl[:, 0] = d.t_lo
-        wl[:, 1] = d.t_lo - d.chill_offset
-        wh[:, 2] = d.t_hi - c0
-        wh[:, 3] = d.nh3_max
-        wh[:, 4] = d.co2_max
-        wh[:, 5] = d.rh_max - d.rh0
-        lo[r : r + NWR * N] = wl.ravel()
-        hi[r : r + NWR * N] = wh.ravel()
-        r += NWR * N
-        lo[r : r + NS * N] = 0.0
-        hi[r : r + NS * N] = np.inf if soft else 0.0
-        r += NS * N
-        lo[r : r + N] = -np.inf
-        hi[r : r + N] = d.heat_vent_max
-        r += N
-        lo[r : r + N] = d.flow_min
-        hi[r : r + N] = np.inf
+        w = self.w
+        _vectors_into(
+            self.N,
+            w.q_temp,
+            w.r_rate,
+            w.slack_linear,
+            d.energy_cost,
+            np.asarray(u_prev, dtype=float),
+            d.chill_gain,
+            d.chill_active,
+            d.chill_offset,
+            d.ref,
+            d.cd,
+            d.Ad,
+            np.asarray(x0, dtype=float),
+            d.u_lo,
+            d.u_hi,
+            d.rate,
+            d.t_lo,
+            d.t_hi,
+            d.nh3_max,
+            d.co2_max,
+            d.rh_max,
+            d.rh0,
+            float(d.heat_vent_max),
+            d.flow_min,
+            soft,
+            q,
+            lo,
+            hi,
+        )
         return q, lo, hi
 
     # -- solve

@@ -108,8 +108,8 @@ def _propagate_cov(P, nzi, nzk, nza, nnz, Qd, dt, T1, T2, n):
             T1[i, j] += a * P[k, j]  # A P (row i of T1 from row k of P)
     for e in range(nnz):
         j, k, a = nzi[e], nzk[e], nza[e]
-        for i in range(n):
-            T2[i, j] += T1[i, k] * a  # (A P) A'
+        for i in range(j + 1):  # (A P) A', upper triangle only (the update below reads i <= j)
+            T2[i, j] += T1[i, k] * a
     for i in range(n):
         for j in range(i, n):
             v = P[i, j] + dt * (T1[i, j] + T1[j, i]) + dt * dt * T2[i, j] + Qd[i, j]
@@ -123,12 +123,12 @@ NIS_EVERY = 300  # NIS is accumulated every 300 samples: near-independent terms 
 
 
 @njit(cache=True, fastmath=_FAST)
-def _group_sums(g, groups, flags, yrow, pos, S):
-    """Moment sums (count, sum t^1..t^4, sum y, t y, t^2 y) over the healthy channels of
-    group g, positions scaled to the house length; S (8,) is overwritten."""
+def _group_sums(c0, c1, flags, yrow, pos, S):
+    """Moment sums (count, sum t^1..t^4, sum y, t y, t^2 y) over the healthy channels
+    c0..c1-1 of a group, positions scaled to the house length; S (8,) is overwritten."""
     S[:] = 0.0
-    for j in range(yrow.shape[0]):
-        if groups[j] == g and not flags[j] and not np.isnan(yrow[j]):
+    for j in range(c0, c1):
+        if not flags[j] and not np.isnan(yrow[j]):
             _add_moments(S, pos[j] * 0.01, yrow[j], 1.0)
 
 
@@ -205,13 +205,17 @@ def run_ekf(
     every,
     k0,
     act,
+    pat,
+    gs,
 ):
     """Run the EKF over the samples in ``Y``.
 
     x (NE,): state; P (na, na): covariance of the carried states ``act`` (na,), both
     updated in place. States outside ``act`` have zero variance and no process noise and
     nothing else depends on them in the dynamics (the bird weight follows the growth
-    table; the heat residual is held), so leaving them out is exact. The state is the twin
+    table; the heat residual is held), so leaving them out is exact. pat (nnz, 2): the
+    structural nonzeros of A over the carried states (compact indices). gs (NYG+1,):
+    channels are ordered by group, group g being channels gs[g]..gs[g+1]-1. The state is the twin
     state (NX) followed by one offset per measurement group: the slowly varying difference
     between the group's healthy-sensor mean and the house mean (calibration offsets and
     where the sensors sit), a first-order Gauss-Markov process with time constant tau_b
@@ -241,7 +245,6 @@ def run_ekf(
     prediction is rejected; a lone channel is gated on its innovation; a flat line
     longer than FLATLINE_SAMPLES is rejected whatever its value.
     """
-    n_ch = Y.shape[1]
     N = Y.shape[0]
     nf = x.shape[0]
     n = act.shape[0]
@@ -272,14 +275,13 @@ def run_ekf(
         for i in range(nf):
             x[i] += dt * fx[i]
         nnz = 0
-        for i in range(n):
-            for j in range(n):
-                a = A[act[i], act[j]]
-                if a != 0.0:
-                    nzi[nnz] = i
-                    nzk[nnz] = j
-                    nza[nnz] = a
-                    nnz += 1
+        for e in range(pat.shape[0]):  # the structural nonzeros of A over the carried states
+            a = A[act[pat[e, 0]], act[pat[e, 1]]]
+            if a != 0.0:
+                nzi[nnz] = pat[e, 0]
+                nzk[nnz] = pat[e, 1]
+                nza[nnz] = a
+                nnz += 1
         _propagate_cov(P, nzi, nzk, nza, nnz, Qd, dt, T1, T2, n)
         h_into(x, p, hx)
         h_jacobian_into(x, p, Hf)
@@ -290,9 +292,9 @@ def run_ekf(
         yrow = Y[k]
         for g in range(NYG):
             cnt[g] = 0
-        for c in range(n_ch):
-            if not flags[c] and not np.isnan(yrow[c]):
-                cnt[groups[c]] += 1
+            for c in range(gs[g], gs[g + 1]):
+                if not flags[c] and not np.isnan(yrow[c]):
+                    cnt[g] += 1
         for g in range(NYG):
             s = R_gate[g]
             for i in range(n):
@@ -303,11 +305,11 @@ def run_ekf(
             lim = gate * np.sqrt(R_gate[g])
             use_loo = cnt[g] >= 3
             if use_loo:
-                _group_sums(g, groups, flags, yrow, pos, S)
+                _group_sums(gs[g], gs[g + 1], flags, yrow, pos, S)
             nu_acc = 0.0
             n_acc = 0.0
-            for c in range(n_ch):
-                if groups[c] != g or np.isnan(yrow[c]):
+            for c in range(gs[g], gs[g + 1]):
+                if np.isnan(yrow[c]):
                     continue
                 nu = yrow[c] - hx[g]
                 bad = False
@@ -323,8 +325,8 @@ def run_ekf(
                 elif cnt[g] == 2 or (flags[c] and cnt[g] == 1):
                     # a pair cannot outvote itself: the one farther from the prediction loses
                     mate = -1
-                    for j in range(n_ch):
-                        if j != c and groups[j] == g and not np.isnan(yrow[j]) and not flags[j]:
+                    for j in range(gs[g], gs[g + 1]):
+                        if j != c and not np.isnan(yrow[j]) and not flags[j]:
                             mate = j
                     if mate >= 0:
                         nm = yrow[mate] - hx[g]
@@ -404,6 +406,8 @@ class EKF:
     samples: int = 0
     _act: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
     _flat: np.ndarray | None = field(default=None, repr=False)
+    _pat: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64), repr=False)
+    _gs: np.ndarray = field(default_factory=lambda: np.zeros(NYG + 1, dtype=np.int64), repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.groups)
@@ -416,6 +420,11 @@ class EKF:
         self.same = np.zeros(n, dtype=np.int64) if self.same is None else self.same
         self.R_gate = self.R.copy() if self.R_gate is None else np.asarray(self.R_gate, dtype=float)
         self.tau_b = np.full(NYG, 6 * 3600.0) if self.tau_b is None else np.asarray(self.tau_b, dtype=float)
+        g = np.asarray(self.groups, dtype=np.int64)
+        if np.any(np.diff(g) < 0) or (g.size and (g.min() < 0 or g.max() >= NYG)):
+            raise ValueError(f"EKF: channels must be ordered by measurement group 0..{NYG - 1}, got {g.tolist()}")
+        self.groups = g
+        self._gs = np.searchsorted(g, np.arange(NYG + 1)).astype(np.int64)
 
     def carried(self) -> np.ndarray:
         """Indices of the states carried in the covariance: nonzero variance or process noise
@@ -443,6 +452,7 @@ class EKF:
             act = self.carried()
             self._act = act
             self._flat = (act[:, None] * self.P.shape[1] + act[None, :]).ravel()
+            self._pat = jacobian_pattern(self.p, act)
         act, flat = self._act, self._flat
         na = act.size
         Pc = self.P.take(flat).reshape(na, na)
@@ -472,6 +482,8 @@ class EKF:
             every,
             self.samples,
             act,
+            self._pat,
+            self._gs,
         )
         self.P.put(flat, Pc)
         self.samples += Y.shape[0]
@@ -481,6 +493,32 @@ class EKF:
         """Time-averaged normalised innovation squared per measurement group (1 dof each),
         sampled every NIS_EVERY samples."""
         return self.stats[:, 0] / np.maximum(self.stats[:, 1], 1.0)
+
+
+def jacobian_pattern(p: np.ndarray, act: np.ndarray, samples: int = 24, seed: int = 0) -> np.ndarray:
+    """Structural nonzeros of the estimator's A over the carried states ``act`` (compact
+    index pairs): the union over generic random operating points (every structural entry
+    is nonzero there) plus the offsets' diagonal. A test checks it along testbed streams."""
+    from flocktwin.twin import layout as T
+
+    rng = np.random.default_rng(seed)
+    mask = np.zeros((NE, NE), dtype=bool)
+    A = np.zeros((NE, NE))
+    for _ in range(samples):
+        x = np.zeros(NE)
+        x[T.X_TA], x[T.X_TW] = rng.uniform(5.0, 38.0), rng.uniform(-10.0, 40.0)
+        x[T.X_CO2], x[T.X_NH3], x[T.X_W] = rng.uniform(400, 5000), rng.uniform(0.5, 40), rng.uniform(2, 25)
+        x[T.X_M], x[T.X_MET], x[T.X_UA] = rng.uniform(0.04, 3.5), rng.uniform(0.5, 2), rng.uniform(0.5, 2)
+        x[T.X_GN], x[T.X_QD], x[T.X_VE] = rng.uniform(0.01, 1), rng.uniform(-5, 5), rng.uniform(0.5, 2)
+        u = rng.uniform(0.05, 1.0, T.NU)
+        u[T.U_HT] *= 500.0
+        w = np.array([rng.uniform(-15, 38), rng.uniform(1, 20), rng.uniform(-15, 30), rng.uniform(0, 900)])
+        w = np.concatenate([w, [rng.uniform(0, 45), rng.uniform(0.5, 1.5)]])
+        jacobian_x(x, u, w, p, A)
+        mask |= A != 0.0
+    mask[np.arange(NX, NE), np.arange(NX, NE)] = True
+    sub = mask[np.ix_(act, act)]
+    return np.argwhere(sub).astype(np.int64)
 
 
 @dataclass(frozen=True)
