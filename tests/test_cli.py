@@ -79,3 +79,13 @@ def test_bench_plant_json():
     d = json.loads(r.output)
     assert d["simulated_days"] == pytest.approx(0.05, rel=1e-3)
     assert d["real_time_factor"] > 0 and d["sensor_samples"] > 4000
+
+
+def test_bench_loop_reports_fastest_of_identical_runs():
+    r = runner.invoke(app, ["bench", "loop", "--days", "0.05", "--repeat", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert len(d["wall_runs_s"]) == 2 and d["wall_s"] == min(d["wall_runs_s"])
+    # 0.05 d = 4,320 s: 15 control steps of 300 s (the last one shorter); no unsolved QP
+    assert d["mpc_solves"] in (14, 15) and d["unsolved_qps"] == 0.0
+    assert isinstance(d["meets_goal"], bool)

@@ -78,21 +78,31 @@ def bench_mpc(horizons: tuple[int, ...] = (6, 12, 24), hours: float = 24.0, star
 
 
 def bench_loop(
-    days: float = 42.0, start: str = "2021-01-10", seed: int = 1, control: ControlConfig | None = None
+    days: float = 42.0,
+    start: str = "2021-01-10",
+    seed: int = 1,
+    control: ControlConfig | None = None,
+    repeat: int = 3,
 ) -> dict:
     """Wall time of the full closed loop: 1-Hz plant and sensors, 1-Hz EKF, MPC every 5 min
-    (configured by ``control``)."""
+    (configured by ``control``). The runs are identical (seeded); ``wall_s`` is the fastest
+    of ``repeat`` (the others measure the machine's noise, listed in ``wall_runs_s``)."""
     from flocktwin.control.mpc_controller import MPCController
     from flocktwin.study.closed_loop import run_closed_loop
 
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
     pin = _one_core()
     cfg = load_preset("default", {"scenario": {"days": days, "start": start, "seed": seed}})
     warm = load_preset("default", {"scenario": {"days": 0.05, "start": start}})
     run_closed_loop(warm, MPCController(control), seed=seed)  # compile / load the numba cache
-    t0 = time.perf_counter()
-    ctl = MPCController(control)
-    res = run_closed_loop(cfg, ctl, seed=seed)
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        ctl = MPCController(control)
+        res = run_closed_loop(cfg, ctl, seed=seed)
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
     qp = sum(r.solve_ms for r in ctl.records) / 1e3
     return {
         "pinning": pin,
@@ -100,10 +110,13 @@ def bench_loop(
         "start": start,
         "seed": seed,
         "wall_s": wall,
+        "wall_runs_s": walls,
+        "wall_median_s": float(np.median(walls)),
         "mpc_solves": len(ctl.records),
         "qp_s": qp,
         "real_time_factor": days * 86400.0 / wall,
         "goal_s": 30.0,
+        "meets_goal": wall <= 30.0,
         "welfare_strategy": ctl.config.mpc.welfare_strategy,
         "unsolved_qps": ctl.slack_summary()["unsolved"],
         "time_in_tnz_pct": res.kpis["time_in_tnz_pct"],

@@ -563,11 +563,12 @@ def bench_loop(
     days: Annotated[float, typer.Option(help="Simulated days.")] = 42.0,
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
     control: Annotated[Path | None, typer.Option(help=CONTROL_HELP)] = None,
+    repeat: Annotated[int, typer.Option(min=1, help="Timed runs; the figure is the fastest (timeit's rule).")] = 3,
 ) -> None:
     """Wall time of the full closed loop (1-Hz plant, sensors, EKF; MPC every 5 min)."""
     from flocktwin.bench_control import bench_loop as run
 
-    _emit(run(days=days, control=_control(control)), json_out, "closed-loop benchmark")
+    _emit(run(days=days, control=_control(control), repeat=repeat), json_out, "closed-loop benchmark")
 
 
 def main() -> None:  # pragma: no cover

@@ -95,7 +95,13 @@ class MpcConfig(_Strict):
         " Off by default: it trades time in the TNZ for NH3 (cold air at the pad end; measured in docs/mpc.md). [-]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
-    eps: float = Field(1e-4, gt=0, le=1e-1, description="OSQP absolute and relative tolerance. [-]")
+    eps: float = Field(
+        3e-4,
+        gt=0,
+        le=1e-1,
+        description="OSQP absolute and relative tolerance (3e-4: inputs are fractions, actuators resolve"
+        " ~5e-3; 42-d bench loop seed 1: QP 12.1 -> 11.0 s against 1e-4, same TNZ, NH3 and energy). [-]",
+    )
     welfare_strategy: Literal["hard_then_soft", "exact_penalty"] = Field(
         "exact_penalty",
         description="'hard_then_soft': solve with hard welfare bounds, soften only if infeasible;"
