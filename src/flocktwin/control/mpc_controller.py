@@ -31,7 +31,7 @@ from flocktwin.control.plan import Plan
 from flocktwin.testbed.interface import Measurements
 from flocktwin.twin import layout as T
 from flocktwin.twin.ekf import EKF
-from flocktwin.twin.observe import Observer, humidity_ratio_g_kg, start_ekf, wet_bulb_stull
+from flocktwin.twin.observe import Observer, forecast_disturbances, start_ekf
 from flocktwin.twin.params import nominal_params
 
 log = logging.getLogger(__name__)
@@ -262,16 +262,11 @@ class MPCController(Controller):
 
     # -- the control step
     def _disturbances(self, t_s: float, times: np.ndarray) -> np.ndarray:
-        W = np.tile(self.w_last, (times.size, 1))
+        fc = None
         if self.weather is not None:
             issued = t_s if self.forecast_issued_s is None else self.forecast_issued_s
             fc = self.weather.forecast(issued, times)
-            W[:, T.W_TOUT] = fc[:, 0]
-            W[:, T.W_WOUT] = humidity_ratio_g_kg(fc[:, 0], fc[:, 1], self.obs.p_pa)
-            W[:, T.W_TWB] = wet_bulb_stull(fc[:, 0], fc[:, 1])
-            W[:, T.W_GHI] = fc[:, 2]
-        W[:, T.W_AGE] = times / 86400.0
-        return W
+        return forecast_disturbances(self.w_last, fc, times, self.obs.p_pa)
 
     def reference(self, t_s: float) -> tuple[float, bool]:
         """Felt-temperature reference at t_s and whether a cloud plan supplied it. [°C]"""

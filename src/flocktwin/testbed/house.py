@@ -139,6 +139,7 @@ class House:
             ]
         )
         self._span = np.array([s.max - s.min for s in self.spec.inputs])
+        self._min = np.array([s.min for s in self.spec.inputs])
         self._cmd = np.zeros(L.NA)
         self._fc = np.zeros(L.NFC)
         self._slow = np.zeros((6, nz))
@@ -243,8 +244,7 @@ class House:
         nch = self._nch
         out = np.empty((raw.shape[0], nch + L.NA + 2))
         out[:, :nch] = raw[:, :nch]
-        for i, sig in enumerate(self.spec.inputs):
-            out[:, nch + i] = sig.min + raw[:, nch + 1 + i] * self._span[i]
+        out[:, nch : nch + L.NA] = self._min + raw[:, nch + 1 : nch + 1 + L.NA] * self._span
         out[:, nch + L.NA] = raw[:, nch + 1 + L.NA]
         out[:, nch + L.NA + 1] = raw[:, nch] / 86400.0
         return Measurements(names=self._names, t=raw[:, nch].copy(), values=out)

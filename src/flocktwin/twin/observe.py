@@ -94,6 +94,30 @@ def _arrays_into(v, ci, ych, ghi, dark_hours, dark_factor, p_pa, U, W, Y):
             Y[k, j] = v[k, ych[j]]
 
 
+@njit(cache=True)
+def _forecast_rows(w_last, fc, times, p_pa, with_fc, W):
+    for k in range(W.shape[0]):
+        for j in range(W.shape[1]):
+            W[k, j] = w_last[j]
+        if with_fc:
+            W[k, T.W_TOUT] = fc[k, 0]
+            W[k, T.W_WOUT] = _humidity_ratio(fc[k, 0], fc[k, 1], p_pa)
+            W[k, T.W_TWB] = _wet_bulb(fc[k, 0], fc[k, 1])
+            W[k, T.W_GHI] = fc[k, 2]
+        W[k, T.W_AGE] = times[k] / 86400.0
+
+
+def forecast_disturbances(w_last: np.ndarray, fc: np.ndarray | None, times: np.ndarray, p_pa: float) -> np.ndarray:
+    """Disturbance rows (len(times), NW) for a prediction: the last measured row, with the
+    outdoor air and irradiance from a forecast ``fc`` (n, 3: T [°C], RH [%], GHI [W/m²]) if
+    given, and the flock age at ``times`` [s]."""
+    times = np.ascontiguousarray(times, dtype=float)
+    W = np.empty((times.size, T.NW))
+    f = np.zeros((times.size, 3)) if fc is None else np.ascontiguousarray(fc, dtype=float)
+    _forecast_rows(np.ascontiguousarray(w_last, dtype=float), f, times, float(p_pa), fc is not None, W)
+    return W
+
+
 _ARRAY_COLUMNS = ("pos_fan_sidewall", "pos_fan_tunnel", "pos_inlet", "pos_heater", "pos_pad", "t_out", "rh_out")
 _ARRAY_COLUMNS += ("age_days", "lights")
 
