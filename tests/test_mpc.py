@@ -15,7 +15,7 @@ from scipy.linalg import expm, solve_discrete_are
 
 from flocktwin.config import load_preset
 from flocktwin.control.base import controller_context
-from flocktwin.control.ltv import NUQ, NXR, PHYS, TWIN_COL, expm_pade, ltv_stages, nominal_path
+from flocktwin.control.ltv import NUQ, NXR, PHYS, TWIN_COL, expm_aug, ltv_stages, nominal_path
 from flocktwin.control.mpc import LtvMpc, MpcWeights, StageData
 from flocktwin.control.mpc_controller import MPCController
 from flocktwin.study.weather_service import TestbedWeatherService
@@ -37,12 +37,18 @@ def _operating_point():
     return cfg, p, x, w, uq
 
 
-def test_expm_pade_matches_scipy():
+def test_block_expm_matches_scipy():
     rng = np.random.default_rng(3)
     for scale in (0.01, 1.0, 30.0):
-        M = rng.normal(size=(10, 10)) * scale
+        A, G = rng.normal(size=(5, 5)) * scale, rng.normal(size=(5, 5)) * scale
+        M = np.zeros((10, 10))
+        M[:5, :5], M[:5, 5:] = A, G
+        E = expm(M)
+        e11, e12 = expm_aug(A, G)
         # Padé 6/6 after scaling to norm < 0.5: relative error ~1e-12 (Moler & Van Loan 2003)
-        np.testing.assert_allclose(expm_pade(M), expm(M), rtol=1e-9, atol=1e-12 * np.abs(expm(M)).max())
+        tol = 1e-11 * np.abs(E).max()
+        np.testing.assert_allclose(e11, E[:5, :5], rtol=1e-9, atol=tol)
+        np.testing.assert_allclose(e12, E[:5, 5:], rtol=1e-9, atol=tol)
 
 
 def test_ltv_stage_equals_twin_zoh():

@@ -32,33 +32,96 @@ _PADE6 = np.array([1.0, 1 / 2, 5 / 44, 1 / 66, 1 / 792, 1 / 15840, 1 / 665280])
 
 
 @njit(cache=True)
-def expm_pade(M):
-    """Matrix exponential by scaling and squaring with the [6/6] Padé approximant
-    (Moler & Van Loan 2003, method 3); relative error ~1e-13 after scaling to ‖M‖ < 0.5."""
-    n = M.shape[0]
+def _mm(X, Y, out):
+    """out = X @ Y for small dense matrices (loops: no BLAS call per 5x5 product)."""
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[1]):
+            acc = 0.0
+            for k in range(X.shape[1]):
+                acc += X[i, k] * Y[k, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def expm_aug(A, G):
+    """exp of the augmented matrix [[A, G], [0, 0]] as its blocks (E11, E12) = (e^A, phi1(A) G),
+    by scaling and squaring with the [6/6] Padé approximant (Moler & Van Loan 2003,
+    method 3; relative error ~1e-13 after scaling to ‖[A G]‖ < 0.5), done on the blocks: powers are [[A^j, A^(j-1) G], [0, 0]], the Padé quotient and the squarings keep
+    the block-triangular form. A quarter of the work of the full augmented matrix."""
+    n = A.shape[0]
+    m = G.shape[1]
     nrm = 0.0
     for i in range(n):
-        s = 0.0
+        r = 0.0
         for j in range(n):
-            s += abs(M[i, j])
-        nrm = max(nrm, s)
+            r += abs(A[i, j])
+        for j in range(m):
+            r += abs(G[i, j])
+        nrm = max(nrm, r)
     sq = 0
     if nrm > 0.5:
         sq = int(np.ceil(np.log2(nrm / 0.5)))
-    A = M / (2.0**sq)
-    num = np.eye(n) * _PADE6[0]
-    den = np.eye(n) * _PADE6[0]
-    P = np.eye(n)
+    sc = 1.0 / 2.0**sq
+    As = A * sc
+    Gs = G * sc
+    N11 = np.eye(n)
+    D11 = np.eye(n)
+    R = np.zeros((n, n + m))  # right-hand sides [N11 | N12 - D12]
+    P = np.eye(n)  # A^(j-1)
+    Pn = np.empty((n, n))
+    Q = np.empty((n, m))
     sign = 1.0
     for j in range(1, 7):
-        P = P @ A
+        _mm(P, Gs, Q)  # top-right block of X^j
+        _mm(P, As, Pn)  # A^j
+        P[:, :] = Pn
         sign = -sign
-        num += _PADE6[j] * P
-        den += sign * _PADE6[j] * P
-    E = np.ascontiguousarray(np.linalg.solve(den, num))
-    for _ in range(sq):
-        E = E @ E
-    return E
+        c = _PADE6[j]
+        for i in range(n):
+            for k in range(n):
+                N11[i, k] += c * P[i, k]
+                D11[i, k] += sign * c * P[i, k]
+            for k in range(m):
+                R[i, n + k] += (c - sign * c) * Q[i, k]
+    R[:, :n] = N11
+    # D11^-1 R by Gaussian elimination with partial pivoting (D11 is close to I here)
+    D = D11.copy()
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(D[r, col]) > abs(D[piv, col]):
+                piv = r
+        if piv != col:
+            for k in range(n):
+                D[col, k], D[piv, k] = D[piv, k], D[col, k]
+            for k in range(n + m):
+                R[col, k], R[piv, k] = R[piv, k], R[col, k]
+        d = D[col, col]
+        for r in range(col + 1, n):
+            f = D[r, col] / d
+            if f != 0.0:
+                for k in range(col, n):
+                    D[r, k] -= f * D[col, k]
+                for k in range(n + m):
+                    R[r, k] -= f * R[col, k]
+    for col in range(n - 1, -1, -1):
+        for k in range(n + m):
+            acc = R[col, k]
+            for j in range(col + 1, n):
+                acc -= D[col, j] * R[j, k]
+            R[col, k] = acc / D[col, col]
+    E11 = np.ascontiguousarray(R[:, :n])
+    E12 = np.ascontiguousarray(R[:, n:])
+    T11 = np.empty((n, n))
+    T12 = np.empty((n, m))
+    for _ in range(sq):  # [[E11, E12], [0, I]]^2 = [[E11^2, E11 E12 + E12], [0, I]]
+        _mm(E11, E12, T12)
+        for i in range(n):
+            for k in range(m):
+                E12[i, k] += T12[i, k]
+        _mm(E11, E11, T11)
+        E11[:, :] = T11
+    return E11, E12
 
 
 @njit(cache=True)
@@ -99,23 +162,23 @@ def ltv_stages(Xn, Uq, Wd, p, dt, heater_kw, Ad, Bd, cd, Hrh, rh0):
     RH ≈ rh0[k] + Hrh[k] · x_phys[k+1]. [%]
     """
     n = Uq.shape[0]
-    M = np.zeros((NXR + NUQ + 1, NXR + NUQ + 1))
+    Ma = np.zeros((NXR, NXR))
+    Mg = np.zeros((NXR, NUQ + 1))
     for k in range(n):
         u = twin_input(Uq[k], heater_kw, 0.0)
         A, B, _E = jacobians(0.0, Xn[k], u, Wd[k], p)
         f0 = f(0.0, Xn[k], u, Wd[k], p)
-        M[:, :] = 0.0
         for i in range(NXR):
             ci = f0[PHYS[i]]
             for j in range(NXR):
                 a = A[PHYS[i], PHYS[j]]
-                M[i, j] = a * dt
+                Ma[i, j] = a * dt
                 ci -= a * Xn[k, PHYS[j]]
             for j in range(NUQ):
                 b = B[PHYS[i], TWIN_COL[j]] * (heater_kw if j == Q_HT else 1.0)
-                M[i, NXR + j] = b * dt
+                Mg[i, j] = b * dt
                 ci -= b * Uq[k, j]
-            M[i, NXR + NUQ] = ci * dt
+            Mg[i, NUQ] = ci * dt
         # the input/affine columns G enter the top-right block linearly (alpha phi(A dt) G), so
         # scaling them to the size of A dt is exact and saves most of the squarings
         na = 0.0
@@ -124,24 +187,24 @@ def ltv_stages(Xn, Uq, Wd, p, dt, heater_kw, Ad, Bd, cd, Hrh, rh0):
             ra = 0.0
             rg = 0.0
             for j in range(NXR):
-                ra += abs(M[i, j])
-            for j in range(NXR, NXR + NUQ + 1):
-                rg += abs(M[i, j])
+                ra += abs(Ma[i, j])
+            for j in range(NUQ + 1):
+                rg += abs(Mg[i, j])
             na = max(na, ra)
             ng = max(ng, rg)
         alpha = 1.0
         if ng > max(na, 0.5):
             alpha = max(na, 0.5) / ng
             for i in range(NXR):
-                for j in range(NXR, NXR + NUQ + 1):
-                    M[i, j] *= alpha
-        Phi = expm_pade(M)  # M is C-contiguous
+                for j in range(NUQ + 1):
+                    Mg[i, j] *= alpha
+        E11, E12 = expm_aug(Ma, Mg)
         for i in range(NXR):
             for j in range(NXR):
-                Ad[k, i, j] = Phi[i, j]
+                Ad[k, i, j] = E11[i, j]
             for j in range(NUQ):
-                Bd[k, i, j] = Phi[i, NXR + j] / alpha
-            cd[k, i] = Phi[i, NXR + NUQ] / alpha
+                Bd[k, i, j] = E12[i, j] / alpha
+            cd[k, i] = E12[i, NUQ] / alpha
         H = h_jacobian(Xn[k + 1], p)
         y = h(Xn[k + 1], p)
         r0 = y[Y_RH]

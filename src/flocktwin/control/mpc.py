@@ -240,8 +240,13 @@ def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> 
     return m, slot
 
 
+@njit(cache=True)
 def _csc_data(slot: np.ndarray, vals: np.ndarray, nnz: int) -> np.ndarray:
-    return np.bincount(slot, weights=vals, minlength=nnz)
+    """CSC data array from triplet values: duplicates of a slot are summed."""
+    out = np.zeros(nnz)
+    for i in range(slot.shape[0]):
+        out[slot[i]] += vals[i]
+    return out
 
 
 @njit(cache=True)
