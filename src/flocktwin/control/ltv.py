@@ -46,8 +46,9 @@ def _mm(X, Y, out):
 def expm_aug(A, G):
     """exp of the augmented matrix [[A, G], [0, 0]] as its blocks (E11, E12) = (e^A, phi1(A) G),
     by scaling and squaring with the [6/6] Padé approximant (Moler & Van Loan 2003,
-    method 3; relative error ~1e-13 after scaling to ‖[A G]‖ < 0.5), done on the blocks: powers are [[A^j, A^(j-1) G], [0, 0]], the Padé quotient and the squarings keep
-    the block-triangular form. A quarter of the work of the full augmented matrix."""
+    method 3; relative error ~1e-13 after scaling to ‖[A G]‖ < 0.5), done on the blocks:
+    powers are [[A^j, A^(j-1) G], [0, 0]], the Padé quotient and the squarings keep the
+    block-triangular form. A quarter of the work of the full augmented matrix."""
     n = A.shape[0]
     m = G.shape[1]
     nrm = 0.0
