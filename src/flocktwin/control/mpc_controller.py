@@ -281,12 +281,14 @@ class MPCController(Controller):
         t_mid = t_s + dt * (np.arange(N) + 0.5)
         t_end = t_s + dt * (np.arange(N) + 1.0)
         W = self._disturbances(t_s, t_mid)
+        Ubar = np.empty((N, NUQ))
         if self.U_seq is None:
-            Ubar = np.tile(self.u_prev, (N, 1))
+            Ubar[:] = self.u_prev
         elif shift:
-            Ubar = np.vstack([self.U_seq[1:], self.U_seq[-1:]])
+            Ubar[:-1] = self.U_seq[1:]
+            Ubar[-1] = self.U_seq[-1]
         else:
-            Ubar = self.U_seq.copy()
+            Ubar[:] = self.U_seq
         Ubar = np.clip(Ubar, self.u_lo, self.u_hi)
         Xn = nominal_path(x0, Ubar, W, self.p, dt, m.substeps, self.heater_kw)
         Ad = np.zeros((N, NXR, NXR))
@@ -339,10 +341,11 @@ class MPCController(Controller):
         else:
             ref = target
         refs = np.minimum(np.maximum(ref, lo), hi)
-        u_hi = np.tile(self.u_hi, (N, 1))
+        u_hi = np.empty((N, NUQ))
+        u_hi[:] = self.u_hi
         tgt = standards.target_temperature(t_s / 86400.0)
         hot = x0[T.X_TA] > standards.welfare_band(self.ctx.welfare, t_s / 86400.0)[1]
-        if not hot and float(np.mean(W[:, T.W_TOUT])) < tgt - m.tunnel_outdoor_margin_k:
+        if not hot and float(W[:, T.W_TOUT].sum()) / N < tgt - m.tunnel_outdoor_margin_k:
             # minimum-ventilation mode: ramp the tunnel down within the rate limit, pads off;
             # transitional ventilation: once the side-wall fans are saturated, a few tunnel
             # fans may run (NH3 and moisture removal in cold weather late in the flock)
