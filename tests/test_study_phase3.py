@@ -91,3 +91,25 @@ def test_control_file_is_validated_and_only_for_the_mpc(tmp_path):
     ok.write_text("[mpc]\nhorizon = 8\n")
     r = CliRunner().invoke(app, ["simulate", "--controller", "rbc", "--days", "0.01", "--control", str(ok)])
     assert r.exit_code == 2 and "applies to the 'mpc' controller" in r.output
+
+
+def test_failing_qps_hand_over_to_the_rule_fallback_not_a_frozen_output():
+    from flocktwin.study.closed_loop import run_closed_loop
+
+    cfg = load_preset("default", {"scenario": {"days": 1.0, "start": "2021-01-10"}})
+    runs = {}
+    # 10 ADMM iterations cannot solve the QP: every step is unsolved; 100,000 failures before
+    # the fallback = the old behaviour (hold the last inputs), the reference to beat
+    for after in (2, 100_000):
+        ctl = MPCController(ControlConfig.model_validate({"mpc": {"max_iter": 10, "fallback_after_failures": after}}))
+        runs[after] = (ctl, run_closed_loop(cfg, ctl, seed=1))
+    ctl, res = runs[2]
+    summ = ctl.slack_summary()
+    assert summ["unsolved"] >= 0.9 * summ["solves"], summ
+    assert summ["fallback_steps"] >= summ["unsolved"] - 1, summ  # from the 2nd failure on
+    assert runs[100_000][0].slack_summary()["fallback_steps"] == 0.0
+    assert np.ptp(res.inputs["u_heater"].to_numpy()) > 0.0  # regulated, not held
+    assert res.house.clip_count == 0  # the plant never had to clip a command
+    # the rules keep the flock in its band far longer than holding the inputs (measured
+    # 42.5 % vs 27.2 % on this day; the MPC itself reaches ~99 %): a safety net, not a controller
+    assert res.kpis["time_in_tnz_pct"] > runs[100_000][1].kpis["time_in_tnz_pct"] + 10.0

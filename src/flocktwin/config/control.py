@@ -110,6 +110,14 @@ class MpcConfig(_Strict):
         " Compared in docs/mpc.md (flocktwin bench loop --control FILE).",
     )
     max_iter: int = Field(4000, ge=10, le=100000, description="OSQP iteration cap. [-]")
+    fallback_after_failures: int = Field(
+        2,
+        ge=1,
+        le=100_000,
+        description="After this many consecutive unsolved QPs the controller regulates on the EKF estimate with"
+        " simple rules (heat below the reference, minimum ventilation by bird weight, more air above it, tunnel"
+        " above the band) until a QP solves again, instead of holding the last inputs. [-]",
+    )
 
 
 class PlannerConfig(_Strict):

@@ -53,6 +53,7 @@ class SolveRecord:
     slack_rh_pct: float
     reference_c: float
     plan_used: bool
+    fallback: bool = False  # the command came from the rule fallback (QP unsolved repeatedly)
 
 
 def _tables() -> np.ndarray:
@@ -208,6 +209,7 @@ class MPCController(Controller):
         self.plans_received = []
         self.plan_rejections = []
         self.last_solution: MpcSolution | None = None
+        self._unsolved = 0  # consecutive unsolved QPs
         self._static: dict[str, np.ndarray] | None = None  # per-step constants, built on first use
 
     def _constants(self) -> dict[str, np.ndarray]:
@@ -390,6 +392,8 @@ class MPCController(Controller):
         self.last_solution = sol
         for note in sol.notes:
             log.warning("t=%.0f s: %s", t_s, note)
+        self._unsolved = 0 if "solved" in sol.status else self._unsolved + 1
+        fallback = self._unsolved >= self.config.mpc.fallback_after_failures
         sm = sol.slack.max(axis=0)
         self.records.append(
             SolveRecord(
@@ -405,14 +409,48 @@ class MPCController(Controller):
                 slack_rh_pct=float(sm[4]),
                 reference_c=float(d.ref[0]),
                 plan_used=plan_used,
+                fallback=fallback,
             )
         )
+        if fallback:
+            u = self._rule_inputs(t_s, x0, d)
+            self.U_seq = None  # the next QP is linearised around the held rule input
+            return self._apply(t_s, u)
         u = np.clip(sol.u[0], self.u_lo, self.u_hi)
         self.U_seq = np.clip(sol.u, self.u_lo, self.u_hi)
+        return self._apply(t_s, u)
+
+    def _apply(self, t_s: float, u: np.ndarray) -> dict[str, float]:
         if u[Q_TU] < 0.02:
             u[Q_PAD] = 0.0  # pads without tunnel flow only wet the litter
         self.u_prev = u
         return self.command(t_s, u)
+
+    def _rule_inputs(self, t_s: float, x0: np.ndarray, d: StageData) -> np.ndarray:
+        """Safety net when QPs keep failing: proportional rules on the EKF estimate (heat from
+        full 0.5 K below the reference, or 0.5 K inside the band's lower edge if higher, to none
+        0.5 K above; Aviagen minimum ventilation by
+        bird weight, raised up to 4x as CO2/NH3 near their limits, all side-wall fans 3 K
+        above the band's upper edge less 1 K (cold air is strong cooling); tunnel fans above the band), within the rate limits, the equipment bounds and the heat + ventilation rule."""
+        age = t_s / 86400.0
+        ta, ref, hi = float(x0[T.X_TA]), float(d.ref[0]), float(d.t_hi[0])
+        q_sw, q_tu = float(d.flow_coef[0]), float(d.flow_coef[1])
+        q_min = standards.minimum_ventilation(standards.expected_weight(age)) * self.birds / 3600.0
+        u = np.zeros(NUQ)
+        aim = max(ref, float(d.t_lo[0]) + 0.5)  # the band's lower edge (with back-off) is the hard side
+        u[Q_HT] = min(max(0.5 + (aim - ta), 0.0), 1.0)
+        # gases: 0 from 600 ppm CO2 / 6 ppm NH3 below their limits to 1 at them; up to 4x the
+        # minimum rate (all fans at once would dump a January house's heat in minutes)
+        co2_lim, nh3_lim = float(d.co2_max[0]), float(d.nh3_max[0])
+        gas = max((x0[T.X_CO2] - (co2_lim - 600.0)) / 600.0, (x0[T.X_NH3] - (nh3_lim - 6.0)) / 6.0, 0.0)
+        vent_gas = min(q_min / q_sw * (1.0 + 2.0 * min(gas, 1.5)), 1.0)
+        u[Q_SW] = max(vent_gas, min(max((ta - (hi - 1.0)) / 3.0, 0.0), 1.0))
+        u[Q_TU] = min(max((ta - hi) / 2.0, 0.0), 1.0) if q_tu > 0.0 else 0.0
+        share = d.vent_share[0] * u[Q_SW] + d.vent_share[1] * u[Q_TU]
+        u[Q_HT] = min(u[Q_HT], max(d.heat_vent_max - share, 0.0))
+        rate = np.asarray(d.rate, dtype=float)
+        u = np.clip(u, self.u_prev - rate, self.u_prev + rate)
+        return np.clip(u, d.u_lo[0], d.u_hi[0])
 
     def command(self, t_s: float, u: np.ndarray) -> dict[str, float]:
         """Plant command from QP fractions, clamped to the contract's limits (logged if it bites)."""
@@ -455,6 +493,7 @@ class MPCController(Controller):
             "solve_ms_median": float(np.median([r.solve_ms for r in self.records])) if n else 0.0,
             "solve_ms_p99": float(np.percentile([r.solve_ms for r in self.records], 99)) if n else 0.0,
             "unsolved": float(sum(1 for r in self.records if "solved" not in r.status)),
+            "fallback_steps": float(sum(1 for r in self.records if r.fallback)),
             "plans_received": float(len(self.plans_received)),
             "plan_solve_s_max": max((p.solve_s for p in self.plans_received), default=0.0),
             "plan_cost_usd_mean": float(np.mean([p.cost for p in self.plans_received])) if self.plans_received else 0.0,
