@@ -427,11 +427,13 @@ class MPCController(Controller):
         return self.command(t_s, u)
 
     def _rule_inputs(self, t_s: float, x0: np.ndarray, d: StageData) -> np.ndarray:
-        """Safety net when QPs keep failing: proportional rules on the EKF estimate (heat from
-        full 0.5 K below the reference, or 0.5 K inside the band's lower edge if higher, to none
-        0.5 K above; Aviagen minimum ventilation by
-        bird weight, raised up to 4x as CO2/NH3 near their limits, all side-wall fans 3 K
-        above the band's upper edge less 1 K (cold air is strong cooling); tunnel fans above the band), within the rate limits, the equipment bounds and the heat + ventilation rule."""
+        """Safety net when QPs keep failing: proportional rules on the EKF estimate.
+
+        Heat from full 0.5 K below the reference (or 0.5 K inside the band's lower edge if
+        that is higher) to none 0.5 K above; Aviagen minimum ventilation by bird weight,
+        raised up to 4x as CO2/NH3 near their limits; all side-wall fans 3 K above the band's
+        upper edge less 1 K (cold air is strong cooling); tunnel fans above the band. Within
+        the rate limits, the equipment bounds and the heat + ventilation rule."""
         age = t_s / 86400.0
         ta, ref, hi = float(x0[T.X_TA]), float(d.ref[0]), float(d.t_hi[0])
         q_sw, q_tu = float(d.flow_coef[0]), float(d.flow_coef[1])
