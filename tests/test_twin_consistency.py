@@ -16,6 +16,6 @@ def test_ekf_consistent_on_held_out_seeds():
         assert res["nees_share_in_band"][g] >= 0.90, (g, res["nees_share_in_band"])
     for g in ("t", "co2", "nh3"):
         assert res["nis_share_in_band"][g] >= 0.90, (g, res["nis_share_in_band"])
-    # RH innovations are heavier-tailed (sensor lag not modelled): measured 89 % on seeds
-    # 4-8; the bound states the known gap instead of hiding it
+    # RH misses on both sides of the band (measured 89 % on seeds 4-8; quiet periods
+    # below, unmodelled fast transients above): the bound states the known gap
     assert res["nis_share_in_band"]["rh"] >= 0.80, res["nis_share_in_band"]
