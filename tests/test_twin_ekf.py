@@ -137,3 +137,24 @@ def test_faulty_sensors_flagged_estimate_stays_close(stream):
     assert np.all(np.isfinite(X))
     # inside the projection bounds of the multipliers (ekf.run_ekf: theta_met 0.3-3, theta_ua 0.2-5)
     assert 0.3 <= X[-1, T.X_MET] <= 3.0 and 0.2 <= X[-1, T.X_UA] <= 5.0
+
+
+def test_jacobian_pattern_covers_every_nonzero_along_a_testbed_stream(stream):
+    from flocktwin.twin.ekf import NE, jacobian_pattern
+    from flocktwin.twin.model import jacobian_x
+
+    cfg, p, obs, U, W, Y, _ = stream
+    e = _ekf(cfg, p, obs, Y, W)
+    X = e.run(U, W, Y, every=60)
+    act = e.carried()
+    pat = {tuple(ij) for ij in jacobian_pattern(p, act)}
+    pos = {int(a): i for i, a in enumerate(act)}
+    A = np.zeros((NE, NE))
+    missed = set()
+    for k in range(X.shape[0]):  # the estimate every minute, with that minute's inputs
+        jacobian_x(X[k, :NE], U[60 * k], W[60 * k], p, A)
+        for i, j in zip(*np.nonzero(A), strict=True):
+            if i in pos and j in pos and (pos[i], pos[j]) not in pat:
+                missed.add((int(i), int(j)))
+    # an entry outside the pattern would be dropped from the covariance propagation
+    assert not missed, missed
