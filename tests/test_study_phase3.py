@@ -111,5 +111,5 @@ def test_failing_qps_hand_over_to_the_rule_fallback_not_a_frozen_output():
     assert np.ptp(res.inputs["u_heater"].to_numpy()) > 0.0  # regulated, not held
     assert res.house.clip_count == 0  # the plant never had to clip a command
     # the rules keep the flock in its band far longer than holding the inputs (measured
-    # 42.5 % vs 27.2 % on this day; the MPC itself reaches ~99 %): a safety net, not a controller
+    # 42.5 % vs 0.3 % on this day; the MPC itself reaches ~99 %): a safety net, not a controller
     assert res.kpis["time_in_tnz_pct"] > runs[100_000][1].kpis["time_in_tnz_pct"] + 10.0

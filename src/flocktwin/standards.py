@@ -44,10 +44,13 @@ def chill_factor(age_d: float) -> float:
     return float(np.interp(age_d, CHILL_DAYS, CHILL_FACTOR))
 
 
+CHILL_SLOPE_PER_FACTOR = 2.0 / 3.0  # the SKOV factor scaled to 2 K/(m/s) at six weeks [K/(m/s)]
+
+
 def chill_slope(age_d):
-    """Felt-temperature drop per m/s of air speed: the SKOV factor scaled to 2 K/(m/s) at
-    six weeks (works on arrays). [K/(m/s)]"""
-    return 2.0 * np.interp(age_d, CHILL_DAYS, CHILL_FACTOR) / 3.0
+    """Felt-temperature drop per m/s of air speed: the SKOV factor times
+    ``CHILL_SLOPE_PER_FACTOR`` (works on arrays). [K/(m/s)]"""
+    return CHILL_SLOPE_PER_FACTOR * np.interp(age_d, CHILL_DAYS, CHILL_FACTOR)
 
 
 def welfare_band(welfare, age_d: float) -> tuple[float, float]:

@@ -100,7 +100,7 @@ class MpcConfig(_Strict):
         gt=0,
         le=1e-1,
         description="OSQP absolute and relative tolerance (3e-4: inputs are fractions, actuators resolve"
-        " ~5e-3; 42-d bench loop seed 1: QP 12.1 -> 11.0 s against 1e-4, same TNZ, NH3 and energy). [-]",
+        " ~5e-3; flocktwin bench loop, seed 1: QP 12.3 s at 1e-4, 10.0 s at 3e-4, same TNZ, NH3 and energy). [-]",
     )
     welfare_strategy: Literal["hard_then_soft", "exact_penalty"] = Field(
         "exact_penalty",

@@ -505,8 +505,8 @@ class LtvMpc:
                 self._solver.update(Px=px, Ax=_csc_data(self._aslot, av, self._annz), q=q, l=lo, u=hi)
             self._px_last = px
         if self._x_ws is not None:
-            # explicit warm start from the last solution (z = A x recomputed): measured 30 %
-            # fewer ADMM iterations over a week than leaving OSQP its own last iterate
+            # explicit warm start from the last solution (z = A x recomputed): fewer ADMM
+            # iterations than leaving OSQP its own last iterate (development runs)
             self._solver.warm_start(x=self._x_ws, y=self._y_ws)
         res = self._solver.solve(raise_error=False)
         iters = int(res.info.iter)
@@ -535,7 +535,7 @@ class LtvMpc:
                 objective=float("nan"),
                 notes=[f"QP not solved ({status}); holding the previous inputs"],
             )
-        self._x_ws, self._y_ws = res.x, res.y
+        self._x_ws, self._y_ws = res.x.copy(), res.y.copy()
         z = res.x
         N = self.N
         u = z[: NUQ * N].reshape(N, NUQ)

@@ -56,6 +56,9 @@ class SolveRecord:
     fallback: bool = False  # the command came from the rule fallback (QP unsolved repeatedly)
 
 
+_CHILL_SLOPE = standards.CHILL_SLOPE_PER_FACTOR  # a module constant numba folds in
+
+
 def _tables() -> np.ndarray:
     """The stored curves as one padded array for :func:`_schedule`: rows (x, y) of the Ross
     target, SKOV chill factor, Ross weight and Aviagen minimum ventilation tables."""
@@ -123,7 +126,7 @@ def _schedule(
     step_h = dt / 3600.0
     for k in range(N):
         age = (t_s + dt * (k + 1.0)) / 86400.0
-        slope[k] = 2.0 * _interp(tab, 1, age) / 3.0  # standards.chill_slope
+        slope[k] = _CHILL_SLOPE * _interp(tab, 1, age)  # standards.chill_slope
         gain[k] = slope[k] * q_tu / area
         active[k] = 1.0 if u_tu[k] * q_tu / area > 0.05 else 0.0
         target[k] = _interp(tab, 0, age)

@@ -10,7 +10,8 @@ innovations fail the gate for most of a window is flagged faulty and excluded un
 has passed the gate again for a full window.
 
 The augmented states (metabolic multiplier, envelope UA correction, NH3 emission rate)
-are random walks.
+are random walks. Each group also has a sensor-offset state, carried in the covariance
+as a Schmidt-Kalman consider state (see :func:`run_ekf`).
 """
 
 from __future__ import annotations
@@ -186,7 +187,6 @@ def run_ekf(
     U,
     W,
     Y,
-    groups,
     pos,
     p,
     Qd,
@@ -210,30 +210,32 @@ def run_ekf(
 ):
     """Run the EKF over the samples in ``Y``.
 
-    x (NE,): state; P (na, na): covariance of the carried states ``act`` (na,), both
-    updated in place. States outside ``act`` have zero variance and no process noise and
-    nothing else depends on them in the dynamics (the bird weight follows the growth
-    table; the heat residual is held), so leaving them out is exact. pat (nnz, 2): the
-    structural nonzeros of A over the carried states (compact indices). gs (NYG+1,):
-    channels are ordered by group, group g being channels gs[g]..gs[g+1]-1. The state is the twin
-    state (NX) followed by one offset per measurement group: the slowly varying difference
-    between the group's healthy-sensor mean and the house mean (calibration offsets and
-    where the sensors sit), a first-order Gauss-Markov process with time constant tau_b
-    (NYG,) [s]. The offsets are Schmidt-Kalman consider states: never updated (a
-    sensor mean cannot tell its own offset from the house, and an updated offset would
-    soak up model error), but carried in P, so the house-mean variance stays honest.
-    U (N, NU), W (N, NW): inputs and disturbances; Y (N, n_channels)
-    measurements (NaN = missing); groups, pos (n_channels,): measurement group and
-    position along the house [m] per channel; Qd (na, na) process noise per step; R
-    (NYG,) white measurement variance per channel (the group mean enters with R/n);
-    R_gate (NYG,) a channel's total variance about the house mean, for the fault gates;
-    gate: threshold in sigmas; window: samples for fault flags. stats (NYG, 3):
-    accumulated NIS (every NIS_EVERY samples counted from k0, the
-    stream index of Y's first row), its count, rejections per group. flags,
-    rej: per-channel fault flag and moving share of rejections. last, same: per-channel
-    last value and count of identical repeats (a live sensor's noise exceeds its
-    resolution, so a long flat line means it is stuck). X_out receives the estimate and
-    variances every ``every`` samples. Returns the number of rows written.
+    State x (NE,): the twin state (NX) followed by one offset per measurement group, the
+    slowly varying difference between the group's healthy-sensor mean and the house mean
+    (calibration offsets and where the sensors sit), a first-order Gauss-Markov process
+    with time constant tau_b (NYG,) [s]. The offsets are Schmidt-Kalman consider states:
+    never updated (a sensor mean cannot tell its own offset from the house, and an updated
+    offset would soak up model error), but carried in P, so the house-mean variance stays
+    honest; their mean is the prior (zero by default), decaying with tau_b.
+
+    P (na, na): covariance of the carried states ``act`` (na,); x and P are updated in
+    place. States outside ``act`` have zero variance and no process noise and nothing
+    depends on them in the dynamics (the bird weight follows the growth table; the heat
+    residual is held), so leaving them out is exact. pat (nnz, 2): the structural
+    nonzeros of A over the carried states (compact indices, :func:`jacobian_pattern`).
+    Qd (na, na): process noise per step.
+
+    U (N, NU), W (N, NW): inputs and disturbances; Y (N, n_channels) measurements (NaN =
+    missing), channels ordered by group, group g being channels gs[g]..gs[g+1]-1; pos
+    (n_channels,): position along the house [m]. R (NYG,): white measurement variance per
+    channel (the group mean enters with R/n); R_gate (NYG,): a channel's total variance
+    about the house mean, for the fault gates; gate: threshold in sigmas; window: samples
+    for fault flags. stats (NYG, 3): accumulated NIS (every NIS_EVERY samples counted from
+    k0, the stream index of Y's first row), its count, rejections per group. flags, rej:
+    per-channel fault flag and moving share of rejections. last, same: per-channel last
+    value and count of identical repeats (a live sensor's noise exceeds its resolution, so
+    a long flat line means it is stuck). X_out receives the estimate and variances every
+    ``every`` samples. Returns the number of rows written.
 
     The group updates use h and H at the predicted state, with later groups' predicted
     outputs moved by H dx: sequential scalar updates that equal the one vector update of
@@ -438,11 +440,6 @@ class EKF:
         """The twin state estimate (a view of the first NX entries of x)."""
         return self.x[:NX]
 
-    @property
-    def offsets(self) -> np.ndarray:
-        """Estimated sensor-mean minus house-mean per group (T °C, RH %, CO2 ppm, NH3 ppm)."""
-        return self.x[NX:]
-
     def run(self, U: np.ndarray, W: np.ndarray, Y: np.ndarray, every: int = 0) -> np.ndarray:
         """Filter a block of samples; returns estimates (and variances) every ``every`` samples."""
         assert self.R_gate is not None and self.tau_b is not None
@@ -463,7 +460,6 @@ class EKF:
             np.ascontiguousarray(U),
             np.ascontiguousarray(W),
             np.ascontiguousarray(Y),
-            self.groups,
             self.pos,
             self.p,
             Qc,
@@ -551,8 +547,8 @@ def default_noise(dt: float = 1.0) -> EkfTuning:
     cent, so the gas states must be free to follow the sensors), the multipliers
     0.5 %/h (they are parameters, not disturbances), the NH3 emission ~3 %/h; the bird
     weight and the heat residual are not estimated. Each group's sensor mean differs
-    from the house mean by a slowly varying offset (a
-    Gauss-Markov state, SD ``OFFSET_SD``, time constant ``OFFSET_TAU_S``): the filter
+    from the house mean by a slowly varying offset (a Gauss-Markov state, SD
+    ``OFFSET_SD``, time constant ``OFFSET_TAU_S``): the filter
     cannot see it, so it stays in P, which keeps the reported uncertainty of the house
     mean honest. R is the white part per channel (noise, turbulence, sensor lag); the
     group mean enters with R/n. R_gate is the full spread of one channel about the

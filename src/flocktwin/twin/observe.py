@@ -40,28 +40,36 @@ def _wet_bulb(t_c, rh_pct):
 
 
 @njit(cache=True)
-def _map2(fn_id, a, b, p_pa, out):
-    for i in range(a.shape[0]):
-        out[i] = _humidity_ratio(a[i], b[i], p_pa) if fn_id == 0 else _wet_bulb(a[i], b[i])
+def _humidity_ratio_each(t, rh, p_pa, out):
+    for i in range(t.shape[0]):
+        out[i] = _humidity_ratio(t[i], rh[i], p_pa)
 
 
-def _apply(fn_id: int, t_c: np.ndarray, rh_pct: np.ndarray, p_pa: float) -> np.ndarray:
-    t = np.asarray(t_c, dtype=float)
-    rh = np.asarray(rh_pct, dtype=float)
-    t, rh = np.broadcast_arrays(t, rh)
-    out = np.empty(t.size)
-    _map2(fn_id, np.ascontiguousarray(t).ravel(), np.ascontiguousarray(rh).ravel(), float(p_pa), out)
-    return out.reshape(t.shape)
+@njit(cache=True)
+def _wet_bulb_each(t, rh, out):
+    for i in range(t.shape[0]):
+        out[i] = _wet_bulb(t[i], rh[i])
+
+
+def _flat_pair(t_c: np.ndarray, rh_pct: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    t, rh = np.broadcast_arrays(np.asarray(t_c, dtype=float), np.asarray(rh_pct, dtype=float))
+    return np.ascontiguousarray(t).ravel(), np.ascontiguousarray(rh).ravel(), t.shape
 
 
 def humidity_ratio_g_kg(t_c: np.ndarray, rh_pct: np.ndarray, p_pa: float) -> np.ndarray:
     """Humidity ratio from T and RH (Magnus saturation pressure). [g/kg]"""
-    return _apply(0, t_c, rh_pct, p_pa)
+    t, rh, shape = _flat_pair(t_c, rh_pct)
+    out = np.empty(t.size)
+    _humidity_ratio_each(t, rh, float(p_pa), out)
+    return out.reshape(shape)
 
 
 def wet_bulb_stull(t_c: np.ndarray, rh_pct: np.ndarray) -> np.ndarray:
     """Wet-bulb temperature, Stull (2011) J. Appl. Meteor. Climatol. 50:2267 (±0.3 K). [°C]"""
-    return _apply(1, t_c, rh_pct, 0.0)
+    t, rh, shape = _flat_pair(t_c, rh_pct)
+    out = np.empty(t.size)
+    _wet_bulb_each(t, rh, out)
+    return out.reshape(shape)
 
 
 @njit(cache=True)
@@ -118,8 +126,18 @@ def forecast_disturbances(w_last: np.ndarray, fc: np.ndarray | None, times: np.n
     return W
 
 
-_ARRAY_COLUMNS = ("pos_fan_sidewall", "pos_fan_tunnel", "pos_inlet", "pos_heater", "pos_pad", "t_out", "rh_out")
-_ARRAY_COLUMNS += ("age_days", "lights")
+# the stream columns _arrays_into reads, in the order of its ``ci`` argument
+_ARRAY_COLUMNS = (
+    "pos_fan_sidewall",
+    "pos_fan_tunnel",
+    "pos_inlet",
+    "pos_heater",
+    "pos_pad",
+    "t_out",
+    "rh_out",
+    "age_days",
+    "lights",
+)
 
 
 @dataclass(frozen=True)
