@@ -158,3 +158,62 @@ def test_jacobian_pattern_covers_every_nonzero_along_a_testbed_stream(stream):
                 missed.add((int(i), int(j)))
     # an entry outside the pattern would be dropped from the covariance propagation
     assert not missed, missed
+
+
+def test_steep_real_gradient_does_not_condemn_the_majority():
+    """A steep, smooth-but-not-parabolic temperature profile along the house (measured on
+    the testbed in January with tunnel fans running: 6.9, 7.2, 7.7, 8.6, 11.5, 21.2 C at
+    10..110 m, day 33 of seed 1) must not flag a majority of the six T sensors. Before the
+    majority rule five of six were flagged and the filter ran open loop ~10 K off."""
+    cfg = load_preset("default")
+    house = make_house(cfg, seed=4)
+    names = [s.name for s in house.spec.measurements]
+    vals, truth = [], []
+    for k in range(8 * 12):
+        u = {"heater": 250.0 if (k // 12) % 2 else 60.0, "fan_sidewall": 17.0 + 17.0 * ((k // 6) % 2), "inlet": 30.0}
+        y = house.advance(u, 300.0)
+        vals.append(y.values)
+        truth.append(house.oracle().zone_state().t_air_c.mean())
+    v = np.vstack(vals)
+    p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
+    obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
+    t = np.arange(1, v.shape[0] + 1, dtype=float)
+    U, W, Y = obs.arrays(names, v, house.weather.at(t, GHI))
+    ch = list(obs.channels)
+    temps = [ch.index(f"temp_{i}") for i in range(1, 7)]
+    profile = np.array([6.9, 7.2, 7.7, 8.6, 11.5, 21.2])
+    # the measured shape, shifted so its mean equals the house mean: only the shape is new
+    Y[4 * 3600 :, temps] += profile - profile.mean()
+    e = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
+    worst, err = 0, []
+    for k0 in range(0, Y.shape[0], 300):
+        e.run(U[k0 : k0 + 300], W[k0 : k0 + 300], Y[k0 : k0 + 300])
+        if k0 >= 4 * 3600:
+            worst = max(worst, int(e.flags[temps].sum()))
+            err.append(e.state[T.X_TA] - truth[k0 // 300])
+    # majority rule: at most (6 - 1) // 2 = 2 of six live channels excluded (the code
+    # before the rule flagged five of the six here)
+    assert worst <= 2
+    # which two are excluded is ambiguous for a profile with a jump at one end: here the
+    # warm end (fused: the four coolest, whose mean is 2.9 K below the house mean); the
+    # error stays within that plus the one-zone model's own error (~0.5 K, docs/twin.md)
+    assert np.max(np.abs(err)) < 3.5
+
+
+def test_cap_exclusions_keeps_the_worst_minority_and_the_flat_lines():
+    from flocktwin.twin.ekf import FLATLINE_SAMPLES, _cap_exclusions
+
+    y = np.array([1.0, 2.0, np.nan, 4.0, 5.0, 6.0, 7.0])
+    same = np.array([0, 0, 0, FLATLINE_SAMPLES + 1, 0, 0, 0])
+    flags = np.array([True, True, False, True, True, False, False])
+    bad = np.array([True, True, False, True, True, True, False])
+    rej = np.array([0.9, 0.6, 0.0, 1.0, 0.9, 0.2, 0.0])
+    res = np.array([3.0, 2.0, 0.0, 9.0, 5.0, 4.0, 0.0])
+    # live judged channels: 0, 1, 4, 5, 6 (2 is NaN, 3 is flat-lined): five voters, cap 2
+    _cap_exclusions(0, 7, y, same, flags, bad, rej, res, 2)
+    # flags 0, 1, 4: channel 1 has the lowest share and goes; 0 and 4 tie at 0.9 and the
+    # smaller residual would go next, but two flags are within the cap
+    assert flags.tolist() == [True, False, False, True, True, False, False]
+    # two flags fill the cap: this sample's rejection of channel 5 is readmitted; the
+    # flat-lined channel 3 stays out whatever the cap
+    assert bad.tolist() == [True, False, False, True, True, False, False]

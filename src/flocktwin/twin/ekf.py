@@ -180,6 +180,39 @@ def _loo_residual(c, included, S, yrow, pos):
     return yc - (a0 + a1 * tc)
 
 
+@njit(cache=True)
+def _cap_exclusions(c0, c1, yrow, same, flags, bad, rej, res, cap):
+    """Keep at most ``cap`` of the group's live, not flat-lined channels excluded: the
+    flags with the highest rejection share stay, then this sample's rejections with the
+    largest residual; the rest are readmitted (flat-lined channels stay out)."""
+    n_flag = 0
+    for c in range(c0, c1):
+        if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and flags[c]:
+            n_flag += 1
+    while n_flag > cap:
+        lo = -1
+        for c in range(c0, c1):
+            if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and flags[c]:
+                # lowest rejection share first; equal (saturated) shares: smallest residual
+                if lo < 0 or rej[c] < rej[lo] - 1e-9 or (abs(rej[c] - rej[lo]) <= 1e-9 and res[c] < res[lo]):
+                    lo = c
+        flags[lo] = False
+        bad[lo] = False
+        n_flag -= 1
+    n_bad = 0
+    for c in range(c0, c1):
+        if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and bad[c] and not flags[c]:
+            n_bad += 1
+    while n_flag + n_bad > cap:
+        lo = -1
+        for c in range(c0, c1):
+            if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and bad[c] and not flags[c]:
+                if lo < 0 or res[c] < res[lo]:
+                    lo = c
+        bad[lo] = False
+        n_bad -= 1
+
+
 @njit(cache=True, fastmath=_FAST)
 def run_ekf(
     x,
@@ -245,7 +278,11 @@ def run_ekf(
     a smooth profile (parabola, or line with few channels) through the others along the
     house (zone gradients are smooth, sensor faults are not); of a disagreeing pair, the channel farther from the
     prediction is rejected; a lone channel is gated on its innovation; a flat line
-    longer than FLATLINE_SAMPLES is rejected whatever its value.
+    longer than FLATLINE_SAMPLES is rejected whatever its value. Majority rule in groups
+    of three or more: at most (n-1)/2 of the n live, not flat-lined channels are excluded
+    at once (:func:`_cap_exclusions`). Without it, a steep real gradient (cold tunnel air
+    entering at the pad end in winter: 6 to 21 C along the house) made the profile test
+    flag five of six temperature sensors, and the filter ran open loop 10 K off.
     """
     N = Y.shape[0]
     nf = x.shape[0]
@@ -265,6 +302,8 @@ def run_ekf(
     nzk = np.zeros(n * n, dtype=np.int64)
     nza = np.zeros(n * n)
     cnt = np.zeros(NYG, dtype=np.int64)
+    bad_c = np.zeros(Y.shape[1], dtype=np.bool_)
+    res_c = np.zeros(Y.shape[1])
     rows = 0
     for g in range(NYG):
         Hf[g, NX + g] = 1.0
@@ -308,22 +347,23 @@ def run_ekf(
             use_loo = cnt[g] >= 3
             if use_loo:
                 _group_sums(gs[g], gs[g + 1], flags, yrow, pos, S)
-            nu_acc = 0.0
-            n_acc = 0.0
+            judged = 0  # live channels that are not flat-lined: the voters of a group of 3+
             for c in range(gs[g], gs[g + 1]):
+                bad_c[c] = False
                 if np.isnan(yrow[c]):
                     continue
                 nu = yrow[c] - hx[g]
-                bad = False
                 if yrow[c] == last[c]:
                     same[c] += 1
                 else:
                     same[c] = 0
                     last[c] = yrow[c]
-                was = flags[c]
+                bad = False
+                res_c[c] = 0.0
                 if cnt[g] >= 4 or (flags[c] and cnt[g] >= 3):
                     r = _loo_residual(c, not flags[c], S, yrow, pos)
                     bad = (not np.isnan(r)) and abs(r) > 2.0 * lim
+                    res_c[c] = 0.0 if np.isnan(r) else abs(r)
                 elif cnt[g] == 2 or (flags[c] and cnt[g] == 1):
                     # a pair cannot outvote itself: the one farther from the prediction loses
                     mate = -1
@@ -337,6 +377,8 @@ def run_ekf(
                     bad = nu * nu > gate * gate * s
                 if same[c] > FLATLINE_SAMPLES:
                     bad = True
+                else:
+                    judged += 1
                 rej[c] += ((1.0 if bad else 0.0) - rej[c]) / window
                 if bad:
                     stats[g, 2] += 1.0
@@ -344,11 +386,19 @@ def run_ekf(
                     flags[c] = True
                 elif rej[c] < 0.05:
                     flags[c] = False
-                if use_loo and flags[c] != was:  # later channels see the flag, as the moment sums must
-                    _add_moments(S, pos[c] * 0.01, yrow[c], -1.0 if flags[c] else 1.0)
-                if flags[c] or bad:
+                bad_c[c] = bad
+            if gs[g + 1] - gs[g] >= 3:
+                # majority rule: only a minority of the voters can be condemned at once; when
+                # more disagree with the smooth profile, the profile is wrong (a steep real
+                # gradient, e.g. cold tunnel air at the pad end), not the sensors
+                cap = (judged - 1) // 2 if judged > 0 else 0
+                _cap_exclusions(gs[g], gs[g + 1], yrow, same, flags, bad_c, rej, res_c, cap)
+            nu_acc = 0.0
+            n_acc = 0.0
+            for c in range(gs[g], gs[g + 1]):
+                if np.isnan(yrow[c]) or flags[c] or bad_c[c]:
                     continue
-                nu_acc += nu
+                nu_acc += yrow[c] - hx[g]
                 n_acc += 1.0
             if n_acc == 0.0:
                 continue
