@@ -88,11 +88,12 @@ class MpcConfig(_Strict):
         " or the house is above its band: cold tunnel air chills the pad end. [K]",
     )
     transitional_tunnel_max: float = Field(
-        0.0,
+        0.1,
         ge=0,
         le=1,
-        description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated."
-        " Off by default: it trades time in the TNZ for NH3 (cold air at the pad end; measured in docs/mpc.md). [-]",
+        description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated"
+        " (transitional ventilation: late-flock NH3 in winter needs more air than the side walls move). 0 turns it"
+        " off; measured in docs/mpc.md. [-]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(
