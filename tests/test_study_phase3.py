@@ -113,3 +113,19 @@ def test_failing_qps_hand_over_to_the_rule_fallback_not_a_frozen_output():
     # the rules keep the flock in its band far longer than holding the inputs (measured
     # 42.5 % vs 0.3 % on this day; the MPC itself reaches ~99 %): a safety net, not a controller
     assert res.kpis["time_in_tnz_pct"] > runs[100_000][1].kpis["time_in_tnz_pct"] + 10.0
+
+
+def test_welfare_diagnostics_counts_nh3_hours_with_the_heaters_at_capacity():
+    import pandas as pd
+
+    from flocktwin.config import load_preset
+    from flocktwin.study.phase3 import welfare_diagnostics
+
+    cfg = load_preset("default")
+    cap = cfg.equipment.heaters.capacity_kw
+    t = np.arange(0, 4 * 3600, 60.0)  # 4 h on the 1-min log grid
+    nh3 = np.where(t < 2 * 3600, 25.0, 10.0)  # over the limit for the first 2 h
+    heat = np.where(t < 3600, cap, 0.5 * cap)  # at capacity for the first hour only
+    ts = pd.DataFrame({"t_s": t, "true_nh3_ppm": nh3, "true_heat_kw": heat})
+    # exactly the overlap: 1 h (60 one-minute rows)
+    assert welfare_diagnostics(ts, cfg)["nh3_hours_heater_at_capacity"] == pytest.approx(1.0, abs=1e-12)

@@ -160,11 +160,8 @@ def test_jacobian_pattern_covers_every_nonzero_along_a_testbed_stream(stream):
     assert not missed, missed
 
 
-def test_steep_real_gradient_does_not_condemn_the_majority():
-    """A steep, smooth-but-not-parabolic temperature profile along the house (measured on
-    the testbed in January with tunnel fans running: 6.9, 7.2, 7.7, 8.6, 11.5, 21.2 C at
-    10..110 m, day 33 of seed 1) must not flag a majority of the six T sensors. Before the
-    majority rule five of six were flagged and the filter ran open loop ~10 K off."""
+@pytest.fixture(scope="module")
+def quiet_stream():
     cfg = load_preset("default")
     house = make_house(cfg, seed=4)
     names = [s.name for s in house.spec.measurements]
@@ -179,11 +176,24 @@ def test_steep_real_gradient_does_not_condemn_the_majority():
     obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
     t = np.arange(1, v.shape[0] + 1, dtype=float)
     U, W, Y = obs.arrays(names, v, house.weather.at(t, GHI))
+    return cfg, p, obs, U, W, Y, np.array(truth)
+
+
+@pytest.mark.parametrize("ramp_s", [0.0, 7200.0])
+def test_steep_real_gradient_does_not_condemn_the_majority(quiet_stream, ramp_s):
+    """A steep temperature profile along the house that no parabola fits (measured on the
+    testbed in January with tunnel fans running: 6.9, 7.2, 7.7, 8.6, 11.5, 21.2 C at
+    10..110 m, day 33 of seed 1), shifted to the house mean so that only its shape is new,
+    appearing at once or over 2 h. Before the majority rule, five of six T sensors were
+    flagged and in closed loop the filter ran open loop ~10 K off."""
+    cfg, p, obs, U, W, Y, truth = quiet_stream
+    Y = Y.copy()
     ch = list(obs.channels)
     temps = [ch.index(f"temp_{i}") for i in range(1, 7)]
     profile = np.array([6.9, 7.2, 7.7, 8.6, 11.5, 21.2])
-    # the measured shape, shifted so its mean equals the house mean: only the shape is new
-    Y[4 * 3600 :, temps] += profile - profile.mean()
+    k = np.arange(Y.shape[0]) - 4 * 3600
+    share = np.clip(k / ramp_s, 0.0, 1.0) if ramp_s > 0 else (k >= 0).astype(float)
+    Y[:, temps] += share[:, None] * (profile - profile.mean())
     e = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
     worst, err = 0, []
     for k0 in range(0, Y.shape[0], 300):
@@ -191,13 +201,18 @@ def test_steep_real_gradient_does_not_condemn_the_majority():
         if k0 >= 4 * 3600:
             worst = max(worst, int(e.flags[temps].sum()))
             err.append(e.state[T.X_TA] - truth[k0 // 300])
-    # majority rule: at most (6 - 1) // 2 = 2 of six live channels excluded (the code
-    # before the rule flagged five of the six here)
-    assert worst <= 2
-    # which two are excluded is ambiguous for a profile with a jump at one end: here the
-    # warm end (fused: the four coolest, whose mean is 2.9 K below the house mean); the
-    # error stays within that plus the one-zone model's own error (~0.5 K, docs/twin.md)
-    assert np.max(np.abs(err)) < 3.5
+    if ramp_s == 0.0:
+        # four of six fail the profile test at once: a majority, so the sample condemns no
+        # one and the filter fuses all six; error: the one-zone model's (~0.5 K, docs/twin.md)
+        assert worst == 0
+        assert np.max(np.abs(err)) < 0.5
+    else:
+        # growing from the ends, the first two deviating channels are a minority and are
+        # flagged; at most (6 - 1) // 2 = 2 stay excluded. Which end goes is ambiguous for
+        # such a profile (here the warm end; the four fused average 2.9 K below the house
+        # mean), so the error is bounded by that plus the model's 0.5 K, not removed
+        assert worst <= 2
+        assert np.max(np.abs(err)) < 3.5
 
 
 def test_cap_exclusions_keeps_the_worst_minority_and_the_flat_lines():

@@ -341,6 +341,14 @@ def _study_phase3(
                 f" {m['slack_used_solves']:.0f}, solve median {m['solve_ms_median']:.2f} ms,"
                 f" p99 {m['solve_ms_p99']:.2f} ms"
             )
+    for ctl in ("rbc", "curve", "mpc"):
+        for season, e in st.get(ctl, {}).items():  # type: ignore[union-attr]
+            dg = e.get("diagnostics", {})
+            if dg:
+                console.print(
+                    f"{ctl} {season}: NH3 over its limit with the heaters at >= 95 % of capacity"
+                    f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h)"
+                )
     sc = bw["scenarios"]
     console.print(
         f"bandwidth (phase 2, {bw_days:g} d): naive streaming {sc['naive_streaming']['mb_per_day']:,.0f} MB/day ->"

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.testbed.kpis import KPI_KEYS
@@ -63,6 +64,18 @@ class RunSpec:
     days: float
 
 
+def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
+    """Where the NH3 hours fall (scoring side: reads the truth log).
+
+    nh3_hours_heater_at_capacity: bird-level NH3 above the limit while the heaters deliver
+    at least 95 % of their capacity. In those hours more air for NH3 costs heat the house
+    does not have, so the two welfare limits cannot both hold with this equipment. [h]"""
+    dt_h = float(np.median(np.diff(ts["t_s"].to_numpy()))) / 3600.0
+    over = ts["true_nh3_ppm"].to_numpy() > cfg.welfare.nh3_max_ppm
+    at_cap = ts["true_heat_kw"].to_numpy() >= 0.95 * cfg.equipment.heaters.capacity_kw
+    return {"nh3_hours_heater_at_capacity": float((over & at_cap).sum() * dt_h)}
+
+
 def _run_one(
     cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_json: str | None = None
 ) -> dict[str, object]:
@@ -89,6 +102,7 @@ def _run_one(
         "wall_s": time.perf_counter() - t0,
         "kpis": res.kpis,
     }
+    row["diagnostics"] = welfare_diagnostics(res.timeseries(), cfg)
     if hasattr(ctl, "slack_summary"):
         row["mpc"] = ctl.slack_summary()  # type: ignore[attr-defined]
         row["mpc"]["clamp_events"] = float(len(ctl.clamp_events))  # type: ignore[attr-defined]
@@ -177,6 +191,9 @@ def aggregate(
                 "std": {k: float(v.std(ddof=1)) if v.size > 1 else 0.0 for k, v in vals.items()},
                 "n": len(rs),
             }
+            if "diagnostics" in rs[0]:
+                dk = rs[0]["diagnostics"].keys()  # type: ignore[union-attr]
+                entry["diagnostics"] = {k: float(np.mean([float(r["diagnostics"][k]) for r in rs])) for k in dk}  # type: ignore[index]
             if "mpc" in rs[0]:
                 mk = rs[0]["mpc"].keys()  # type: ignore[union-attr]
                 entry["mpc"] = {k: float(np.mean([float(r["mpc"][k]) for r in rs])) for k in mk}  # type: ignore[index]

@@ -279,10 +279,12 @@ def run_ekf(
     house (zone gradients are smooth, sensor faults are not); of a disagreeing pair, the channel farther from the
     prediction is rejected; a lone channel is gated on its innovation; a flat line
     longer than FLATLINE_SAMPLES is rejected whatever its value. Majority rule in groups
-    of three or more: at most (n-1)/2 of the n live, not flat-lined channels are excluded
-    at once (:func:`_cap_exclusions`). Without it, a steep real gradient (cold tunnel air
-    entering at the pad end in winter: 6 to 21 C along the house) made the profile test
-    flag five of six temperature sensors, and the filter ran open loop 10 K off.
+    of three or more, over the n live channels that are not flat-lined: when more than
+    (n-1)/2 of them fail the profile test (flagged ones included), the profile is wrong,
+    not the sensors: the sample condemns no one and fuses all n; otherwise at most (n-1)/2
+    are excluded (:func:`_cap_exclusions`). Without it, a steep real gradient (cold tunnel
+    air entering at the pad end in winter: 7 to 21 C along the house) made the profile
+    test flag five of six temperature sensors, and the filter ran open loop 10 K off.
     """
     N = Y.shape[0]
     nf = x.shape[0]
@@ -348,6 +350,7 @@ def run_ekf(
             if use_loo:
                 _group_sums(gs[g], gs[g + 1], flags, yrow, pos, S)
             judged = 0  # live channels that are not flat-lined: the voters of a group of 3+
+            n_dis = 0  # voters failing the profile test (flagged ones included)
             for c in range(gs[g], gs[g + 1]):
                 bad_c[c] = False
                 if np.isnan(yrow[c]):
@@ -379,24 +382,33 @@ def run_ekf(
                     bad = True
                 else:
                     judged += 1
-                rej[c] += ((1.0 if bad else 0.0) - rej[c]) / window
-                if bad:
+                    if bad:
+                        n_dis += 1
+                bad_c[c] = bad
+            # majority rule: only a minority of the voters can be condemned. When more than
+            # (n-1)/2 of them disagree with the smooth profile, the profile is wrong (a steep
+            # real gradient, e.g. cold tunnel air at the pad end), not the sensors: the sample
+            # condemns no one and every live channel that is not flat-lined is fused
+            cap = (judged - 1) // 2 if judged > 0 else 0
+            void = gs[g + 1] - gs[g] >= 3 and n_dis > cap
+            for c in range(gs[g], gs[g + 1]):
+                if np.isnan(yrow[c]):
+                    continue
+                if void and same[c] <= FLATLINE_SAMPLES:
+                    bad_c[c] = False
+                rej[c] += ((1.0 if bad_c[c] else 0.0) - rej[c]) / window
+                if bad_c[c]:
                     stats[g, 2] += 1.0
                 if rej[c] > 0.5:
                     flags[c] = True
                 elif rej[c] < 0.05:
                     flags[c] = False
-                bad_c[c] = bad
-            if gs[g + 1] - gs[g] >= 3:
-                # majority rule: only a minority of the voters can be condemned at once; when
-                # more disagree with the smooth profile, the profile is wrong (a steep real
-                # gradient, e.g. cold tunnel air at the pad end), not the sensors
-                cap = (judged - 1) // 2 if judged > 0 else 0
+            if gs[g + 1] - gs[g] >= 3 and not void:
                 _cap_exclusions(gs[g], gs[g + 1], yrow, same, flags, bad_c, rej, res_c, cap)
             nu_acc = 0.0
             n_acc = 0.0
             for c in range(gs[g], gs[g + 1]):
-                if np.isnan(yrow[c]) or flags[c] or bad_c[c]:
+                if np.isnan(yrow[c]) or bad_c[c] or (flags[c] and not (void and same[c] <= FLATLINE_SAMPLES)):
                     continue
                 nu_acc += yrow[c] - hx[g]
                 n_acc += 1.0
