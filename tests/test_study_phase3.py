@@ -126,6 +126,12 @@ def test_welfare_diagnostics_counts_nh3_hours_with_the_heaters_at_capacity():
     t = np.arange(0, 4 * 3600, 60.0)  # 4 h on the 1-min log grid
     nh3 = np.where(t < 2 * 3600, 25.0, 10.0)  # over the limit for the first 2 h
     heat = np.where(t < 3600, cap, 0.5 * cap)  # at capacity for the first hour only
-    ts = pd.DataFrame({"t_s": t, "true_nh3_ppm": nh3, "true_heat_kw": heat})
-    # exactly the overlap: 1 h (60 one-minute rows)
-    assert welfare_diagnostics(ts, cfg)["nh3_hours_heater_at_capacity"] == pytest.approx(1.0, abs=1e-12)
+    target = np.full(t.size, 20.0)
+    felt = np.where(t >= 0.5 * 3600, 17.0, 19.0)  # below 20 - 2 K from 0.5 h on
+    ts = pd.DataFrame(
+        {"t_s": t, "true_nh3_ppm": nh3, "true_heat_kw": heat, "true_target_c": target, "true_t_bird_eff_c": felt}
+    )
+    d = welfare_diagnostics(ts, cfg)
+    # exactly the overlaps on the 1-min grid: NH3 1 h, cold 0.5 h (the heaters' first hour)
+    assert d["nh3_hours_heater_at_capacity"] == pytest.approx(1.0, abs=1e-12)
+    assert d["below_tnz_hours_heater_at_capacity"] == pytest.approx(0.5, abs=1e-12)

@@ -345,9 +345,11 @@ def _study_phase3(
         for season, e in st.get(ctl, {}).items():  # type: ignore[union-attr]
             dg = e.get("diagnostics", {})
             if dg:
+                hours = 0.01 * e["mean"]["time_below_tnz_pct"] * 24.0 * e["mean"]["simulated_days"]
                 console.print(
-                    f"{ctl} {season}: NH3 over its limit with the heaters at >= 95 % of capacity"
-                    f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h)"
+                    f"{ctl} {season}, heaters at >= 95 % of capacity: NH3 over its limit"
+                    f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h),"
+                    f" birds below the TNZ {dg['below_tnz_hours_heater_at_capacity']:.1f} h (of {hours:.1f} h)"
                 )
     sc = bw["scenarios"]
     console.print(

@@ -68,12 +68,19 @@ def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
     """Where the NH3 hours fall (scoring side: reads the truth log).
 
     nh3_hours_heater_at_capacity: bird-level NH3 above the limit while the heaters deliver
-    at least 95 % of their capacity. In those hours more air for NH3 costs heat the house
-    does not have, so the two welfare limits cannot both hold with this equipment. [h]"""
+    at least 95 % of their capacity; below_tnz_hours_heater_at_capacity: the bird-level
+    felt temperature below the band at the same time. In those hours more air for NH3
+    costs heat the house does not have, so the two welfare limits cannot both hold with
+    this equipment. [h]"""
     dt_h = float(np.median(np.diff(ts["t_s"].to_numpy()))) / 3600.0
     over = ts["true_nh3_ppm"].to_numpy() > cfg.welfare.nh3_max_ppm
     at_cap = ts["true_heat_kw"].to_numpy() >= 0.95 * cfg.equipment.heaters.capacity_kw
-    return {"nh3_hours_heater_at_capacity": float((over & at_cap).sum() * dt_h)}
+    # the same age band as the time_below_tnz_pct KPI (the kernel scores it in either tnz_mode)
+    cold = ts["true_t_bird_eff_c"].to_numpy() < ts["true_target_c"].to_numpy() - cfg.welfare.tnz_below_k
+    return {
+        "nh3_hours_heater_at_capacity": float((over & at_cap).sum() * dt_h),
+        "below_tnz_hours_heater_at_capacity": float((cold & at_cap).sum() * dt_h),
+    }
 
 
 def _run_one(

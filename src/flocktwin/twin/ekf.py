@@ -305,6 +305,7 @@ def run_ekf(
     nza = np.zeros(n * n)
     cnt = np.zeros(NYG, dtype=np.int64)
     bad_c = np.zeros(Y.shape[1], dtype=np.bool_)
+    inv_window = 1.0 / window
     res_c = np.zeros(Y.shape[1])
     rows = 0
     for g in range(NYG):
@@ -390,20 +391,25 @@ def run_ekf(
             # real gradient, e.g. cold tunnel air at the pad end), not the sensors: the sample
             # condemns no one and every live channel that is not flat-lined is fused
             cap = (judged - 1) // 2 if judged > 0 else 0
-            void = gs[g + 1] - gs[g] >= 3 and n_dis > cap
+            vote = gs[g + 1] - gs[g] >= 3
+            void = vote and n_dis > cap
+            n_ex = 0  # voters excluded after this sample's flag update
             for c in range(gs[g], gs[g + 1]):
                 if np.isnan(yrow[c]):
                     continue
-                if void and same[c] <= FLATLINE_SAMPLES:
+                judged_c = same[c] <= FLATLINE_SAMPLES
+                if void and judged_c:
                     bad_c[c] = False
-                rej[c] += ((1.0 if bad_c[c] else 0.0) - rej[c]) / window
+                rej[c] += ((1.0 if bad_c[c] else 0.0) - rej[c]) * inv_window
                 if bad_c[c]:
                     stats[g, 2] += 1.0
                 if rej[c] > 0.5:
                     flags[c] = True
                 elif rej[c] < 0.05:
                     flags[c] = False
-            if gs[g + 1] - gs[g] >= 3 and not void:
+                if judged_c and (flags[c] or bad_c[c]):
+                    n_ex += 1
+            if vote and not void and n_ex > cap:
                 _cap_exclusions(gs[g], gs[g + 1], yrow, same, flags, bad_c, rej, res_c, cap)
             nu_acc = 0.0
             n_acc = 0.0
