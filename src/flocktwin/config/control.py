@@ -88,7 +88,7 @@ class MpcConfig(_Strict):
         " or the house is above its band: cold tunnel air chills the pad end. [K]",
     )
     transitional_tunnel_max: float = Field(
-        0.1,
+        0.2,
         ge=0,
         le=1,
         description="In cold weather, tunnel fans may add up to this share once the side-wall fans are saturated"
