@@ -61,10 +61,16 @@ def stream():
             }
         },
     )
+    return _testbed_stream(cfg, hours=12)
+
+
+def _testbed_stream(cfg, hours: int):
+    """``hours`` of the testbed (seed 4) in 5-min blocks with changing heat and ventilation:
+    (cfg, p, obs, U, W, Y, truth) with truth rows (t, house-mean T, CO2, NH3) per block."""
     house = make_house(cfg, seed=4)
     names = [s.name for s in house.spec.measurements]
     vals, truth = [], []
-    for k in range(12 * 12):  # 12 h in 5-min blocks with changing heat and ventilation
+    for k in range(hours * 12):
         u = {"heater": 250.0 if (k // 12) % 2 else 60.0, "fan_sidewall": 17.0 + 17.0 * ((k // 6) % 2), "inlet": 30.0}
         y = house.advance(u, 300.0)
         vals.append(y.values)
@@ -162,21 +168,7 @@ def test_jacobian_pattern_covers_every_nonzero_along_a_testbed_stream(stream):
 
 @pytest.fixture(scope="module")
 def quiet_stream():
-    cfg = load_preset("default")
-    house = make_house(cfg, seed=4)
-    names = [s.name for s in house.spec.measurements]
-    vals, truth = [], []
-    for k in range(8 * 12):
-        u = {"heater": 250.0 if (k // 12) % 2 else 60.0, "fan_sidewall": 17.0 + 17.0 * ((k // 6) % 2), "inlet": 30.0}
-        y = house.advance(u, 300.0)
-        vals.append(y.values)
-        truth.append(house.oracle().zone_state().t_air_c.mean())
-    v = np.vstack(vals)
-    p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
-    obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
-    t = np.arange(1, v.shape[0] + 1, dtype=float)
-    U, W, Y = obs.arrays(names, v, house.weather.at(t, GHI))
-    return cfg, p, obs, U, W, Y, np.array(truth)
+    return _testbed_stream(load_preset("default"), hours=8)
 
 
 @pytest.mark.parametrize("ramp_s", [0.0, 7200.0])
@@ -200,7 +192,7 @@ def test_steep_real_gradient_does_not_condemn_the_majority(quiet_stream, ramp_s)
         e.run(U[k0 : k0 + 300], W[k0 : k0 + 300], Y[k0 : k0 + 300])
         if k0 >= 4 * 3600:
             worst = max(worst, int(e.flags[temps].sum()))
-            err.append(e.state[T.X_TA] - truth[k0 // 300])
+            err.append(e.state[T.X_TA] - truth[k0 // 300, 1])
     if ramp_s == 0.0:
         # four of six fail the profile test at once: a majority, so the sample condemns no
         # one and the filter fuses all six; error: the one-zone model's (~0.5 K, docs/twin.md)

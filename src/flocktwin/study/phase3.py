@@ -72,7 +72,7 @@ def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
     felt temperature below the band at the same time. In those hours more air for NH3
     costs heat the house does not have, so the two welfare limits cannot both hold with
     this equipment. [h]"""
-    dt_h = float(np.median(np.diff(ts["t_s"].to_numpy()))) / 3600.0
+    dt_h = cfg.scenario.log_interval_s / 3600.0  # the truth log's step
     over = ts["true_nh3_ppm"].to_numpy() > cfg.welfare.nh3_max_ppm
     at_cap = ts["true_heat_kw"].to_numpy() >= 0.95 * cfg.equipment.heaters.capacity_kw
     # the same age band as the time_below_tnz_pct KPI (the kernel scores it in either tnz_mode)

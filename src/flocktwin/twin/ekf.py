@@ -130,19 +130,19 @@ def _group_sums(c0, c1, flags, yrow, pos, S):
     S[:] = 0.0
     for j in range(c0, c1):
         if not flags[j] and not np.isnan(yrow[j]):
-            _add_moments(S, pos[j] * 0.01, yrow[j], 1.0)
+            _add_moments(S, pos[j] * 0.01, yrow[j])
 
 
 @njit(cache=True, fastmath=_FAST)
-def _add_moments(S, t, y, sign):
-    S[0] += sign
-    S[1] += sign * t
-    S[2] += sign * t * t
-    S[3] += sign * t * t * t
-    S[4] += sign * t * t * t * t
-    S[5] += sign * y
-    S[6] += sign * t * y
-    S[7] += sign * t * t * y
+def _add_moments(S, t, y):
+    S[0] += 1.0
+    S[1] += t
+    S[2] += t * t
+    S[3] += t * t * t
+    S[4] += t * t * t * t
+    S[5] += y
+    S[6] += t * y
+    S[7] += t * t * y
 
 
 @njit(cache=True, fastmath=_FAST)
@@ -181,32 +181,36 @@ def _loo_residual(c, included, S, yrow, pos):
 
 
 @njit(cache=True)
+def _voter(c, yrow, same):
+    """A channel that votes on its group: live this sample and not flat-lined."""
+    return not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES
+
+
+@njit(cache=True)
 def _cap_exclusions(c0, c1, yrow, same, flags, bad, rej, res, cap):
-    """Keep at most ``cap`` of the group's live, not flat-lined channels excluded: the
-    flags with the highest rejection share stay, then this sample's rejections with the
-    largest residual; the rest are readmitted (flat-lined channels stay out)."""
+    """Keep at most ``cap`` of the group's voters excluded: the flags with the highest
+    rejection share stay, then this sample's rejections with the largest residual; the
+    rest are readmitted (flat-lined channels stay out)."""
     n_flag = 0
+    n_bad = 0
     for c in range(c0, c1):
-        if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and flags[c]:
-            n_flag += 1
+        if _voter(c, yrow, same):
+            n_flag += flags[c]
+            n_bad += bad[c] and not flags[c]
     while n_flag > cap:
         lo = -1
         for c in range(c0, c1):
-            if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and flags[c]:
+            if _voter(c, yrow, same) and flags[c]:
                 # lowest rejection share first; equal (saturated) shares: smallest residual
                 if lo < 0 or rej[c] < rej[lo] - 1e-9 or (abs(rej[c] - rej[lo]) <= 1e-9 and res[c] < res[lo]):
                     lo = c
         flags[lo] = False
         bad[lo] = False
         n_flag -= 1
-    n_bad = 0
-    for c in range(c0, c1):
-        if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and bad[c] and not flags[c]:
-            n_bad += 1
     while n_flag + n_bad > cap:
         lo = -1
         for c in range(c0, c1):
-            if not np.isnan(yrow[c]) and same[c] <= FLATLINE_SAMPLES and bad[c] and not flags[c]:
+            if _voter(c, yrow, same) and bad[c] and not flags[c]:
                 if lo < 0 or res[c] < res[lo]:
                     lo = c
         bad[lo] = False
@@ -414,7 +418,8 @@ def run_ekf(
             nu_acc = 0.0
             n_acc = 0.0
             for c in range(gs[g], gs[g + 1]):
-                if np.isnan(yrow[c]) or bad_c[c] or (flags[c] and not (void and same[c] <= FLATLINE_SAMPLES)):
+                # in a void sample every voter is fused, flagged or not (flat lines stay bad)
+                if np.isnan(yrow[c]) or bad_c[c] or (flags[c] and not void):
                     continue
                 nu_acc += yrow[c] - hx[g]
                 n_acc += 1.0
