@@ -166,7 +166,9 @@ SL_EVAP, SL_RVS, SL_CS, SL_KGA, SL_KU, SL_AEXP = range(6)
 NSL = 6
 
 
-@njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
+# no "contract": fused multiply-adds differ between a fresh compile and numba's cache, which
+# made results depend on the cache state (see twin/ekf.py)
+@njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "afn", "reassoc"})
 def run_kernel(
     P,
     W,

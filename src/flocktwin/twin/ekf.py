@@ -25,9 +25,12 @@ from flocktwin import _jit  # noqa: F401
 from flocktwin.twin.layout import NX, NYG, X_GN, X_MET, X_UA, X_VE
 from flocktwin.twin.model import f_into, h_into, h_jacobian_into, jacobian_x
 
-# reassociation and fused multiply-add let LLVM vectorise the covariance loops (measured
-# 2.9 -> 2.2-2.4 us per step); no "nnan"/"ninf": missing samples are NaN and must stay testable
-_FAST = {"reassoc", "contract", "arcp"}
+# reassociation lets LLVM vectorise the covariance loops; no "nnan"/"ninf": missing samples
+# are NaN and must stay testable. No "contract": numba fuses multiply-adds differently in a
+# fresh compile and in code loaded from its cache (measured: EKF states 3e-15 apart after
+# one day), and the closed loop amplifies that into different cycle KPIs, so results
+# depended on the cache state (test_results_do_not_depend_on_the_numba_cache)
+_FAST = {"reassoc", "arcp"}
 
 
 # ----------------------------------------------------------------------------- pure functions
