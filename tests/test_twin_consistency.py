@@ -14,8 +14,7 @@ def test_ekf_consistent_on_held_out_seeds():
     # the time points; 90 % allows for the finite, time-correlated sample
     for g in ("t_air", "w", "co2", "nh3"):
         assert res["nees_share_in_band"][g] >= 0.90, (g, res["nees_share_in_band"])
-    for g in ("t", "co2", "nh3"):
+    # RH failed this (89 % on seeds 4-8) until the twin got its moisture source state:
+    # litter evaporation, 17 of 28 g/s with day-old chicks, was missing from the model
+    for g in ("t", "rh", "co2", "nh3"):
         assert res["nis_share_in_band"][g] >= 0.90, (g, res["nis_share_in_band"])
-    # RH misses on both sides of the band (measured 89 % on seeds 4-8; quiet periods
-    # below, unmodelled fast transients above): the bound states the known gap
-    assert res["nis_share_in_band"]["rh"] >= 0.80, res["nis_share_in_band"]

@@ -582,6 +582,7 @@ def jacobian_pattern(p: np.ndarray, act: np.ndarray, samples: int = 24, seed: in
         x[T.X_CO2], x[T.X_NH3], x[T.X_W] = rng.uniform(400, 5000), rng.uniform(0.5, 40), rng.uniform(2, 25)
         x[T.X_M], x[T.X_MET], x[T.X_UA] = rng.uniform(0.04, 3.5), rng.uniform(0.5, 2), rng.uniform(0.5, 2)
         x[T.X_GN], x[T.X_QD], x[T.X_VE] = rng.uniform(0.01, 1), rng.uniform(-5, 5), rng.uniform(0.5, 2)
+        x[T.X_GW] = rng.uniform(-10, 50)
         u = rng.uniform(0.05, 1.0, T.NU)
         u[T.U_HT] *= 500.0
         w = np.array([rng.uniform(-15, 38), rng.uniform(1, 20), rng.uniform(-15, 30), rng.uniform(0, 900)])
@@ -612,6 +613,10 @@ class EkfTuning:
 # the house mean but a side-wall pattern need not)
 OFFSET_SD = (0.12, 0.5, 70.0, 0.45)
 OFFSET_TAU_S = (6 * 3600.0, 6 * 3600.0, 6 * 3600.0, 6 * 3600.0)
+# moisture source random walk per sqrt(hour): litter evaporation moves with litter moisture
+# and temperature over hours, by about a third of its level in a day [g/s]
+Q_GW_G_S = 3.0
+Q_W_G_KG_S = 0.0045  # humidity ratio model error per sqrt(second) [g/kg]
 
 
 def default_noise(dt: float = 1.0) -> EkfTuning:
@@ -621,7 +626,9 @@ def default_noise(dt: float = 1.0) -> EkfTuning:
     0.005 K/s, structure 0.002 K/s, CO2 7 ppm/s, NH3 0.02 ppm/s, humidity 0.0045 g/kg/s
     (the blueprint model's production and removal terms are uncertain by tens of per
     cent, so the gas states must be free to follow the sensors), the multipliers
-    0.5 %/h (they are parameters, not disturbances), the NH3 emission ~3 %/h; the bird
+    0.5 %/h (they are parameters, not disturbances), the NH3 emission ~3 %/h, the
+    moisture source 3 g/s per sqrt(h) (litter evaporation, ~17 g/s with chicks on the
+    testbed's litter, follows litter moisture and temperature over hours); the bird
     weight and the heat residual are not estimated. Each group's sensor mean differs
     from the house mean by a slowly varying offset (a Gauss-Markov state, SD
     ``OFFSET_SD``, time constant ``OFFSET_TAU_S``): the filter
@@ -640,13 +647,14 @@ def default_noise(dt: float = 1.0) -> EkfTuning:
     q[T.X_TW] = 0.002**2
     q[T.X_CO2] = 7.0**2
     q[T.X_NH3] = 0.02**2
-    q[T.X_W] = 0.0045**2
+    q[T.X_W] = Q_W_G_KG_S**2
     q[T.X_M] = 0.0  # weight follows the expected growth curve; only theta_met x m^0.75 is observable
     q[T.X_MET] = 0.005**2 / 3600.0
     q[T.X_UA] = 0.005**2 / 3600.0
     q[T.X_GN] = 0.03**2 / 3600.0
     q[T.X_QD] = 0.0  # heat residual kept in the state for studies; inactive by default (overlaps theta_ua)
     q[T.X_VE] = 0.005**2 / 3600.0
+    q[T.X_GW] = Q_GW_G_S**2 / 3600.0
     sd = np.array(OFFSET_SD)
     tau = np.array(OFFSET_TAU_S)
     q[NX:] = 2.0 * sd**2 / tau  # stationary variance sd^2 of the Euler-discretised process
@@ -658,5 +666,6 @@ def default_noise(dt: float = 1.0) -> EkfTuning:
     p0[T.X_M], p0[T.X_MET], p0[T.X_UA], p0[T.X_GN] = 0.0, 0.2**2, 0.3**2, 0.1**2
     p0[T.X_QD] = 0.0
     p0[T.X_VE] = 0.2**2
+    p0[T.X_GW] = 10.0**2
     p0[NX:] = sd**2
     return EkfTuning(Qd=Qd, R=R, R_gate=R_gate, P0=np.diag(p0), tau_b=tau)

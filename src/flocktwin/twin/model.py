@@ -11,9 +11,12 @@ Jacobians ``A = df/dx``, ``B = df/du``, ``E = df/dw`` and the output map ``h(x, 
     C_w dT_w/dt = theta_ua G_os (T_out - T_w) + A_sol GHI - G_sa (T_w - T_a)
 
 with Q_v = e_v (q_sw u_sw + q_tu u_tu) + q_leak. Ventilation makes it bilinear. CO2, NH3
-and humidity follow V dc/dt = Q_v (c_in - c) + G. theta_met, theta_ua, the NH3
-emission rate and an additive heat residual (unmodelled heat, e.g. litter and ground
-storage) are random-walk states for the EKF.
+and humidity follow V dc/dt = Q_v (c_in - c) + G. The moisture production G_w is the
+birds' latent heat (CIGR) plus combustion water plus a moisture source state g_w (litter
+and drinker evaporation, which no blueprint gives and which dominates with chicks on
+wet litter). theta_met, theta_ua, the NH3 emission rate, g_w and an additive heat
+residual (unmodelled heat, e.g. litter and ground storage) are random-walk states for
+the EKF.
 
 Compiled with numba so the 1-Hz EKF costs microseconds; call the functions with numpy
 arrays from Python as well.
@@ -67,6 +70,7 @@ from flocktwin.twin.layout import (
     W_WOUT,
     X_CO2,
     X_GN,
+    X_GW,
     X_M,
     X_MET,
     X_NH3,
@@ -151,7 +155,9 @@ def f_into(t, x, u, w, p, dx):
     g_co2 = th * nb * hpa * tot / 1000.0 * CO2_HOUSE_M3_H_HPU / 3600.0 + u[U_HT] * 1000.0 * p[P_HEAT_CO2]
     dx[X_CO2] = (qv * (p[P_CO2_OUT] - x[X_CO2]) + 1e6 * g_co2) / V
     dx[X_NH3] = (-qv * x[X_NH3] + 1e3 * x[X_GN] / p[P_RHO_NH3]) / V
-    latent_g = p[P_LAT] * th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0
+    latent_g = (
+        p[P_LAT] * th * nb * hpa * (tot - sens) / LATENT_J_G + u[U_HT] * 1000.0 * p[P_HEAT_H2O] * 1000.0 + x[X_GW]
+    )
     dx[X_W] = (qv * (w[W_WOUT] - x[X_W]) + qtu * pad * dwb * CP_OVER_HFG_G + latent_g / p[P_RHO]) / V
     dx[X_M] = _growth(w[W_AGE], p)
 
@@ -197,6 +203,7 @@ def jacobian_x(x, u, w, p, A):
     A[X_W, X_TA] = th * nb * hpa * dlat * kl
     A[X_W, X_M] = th * nb * dhpa_dm * lat * kl
     A[X_W, X_MET] = nb * hpa * lat * kl
+    A[X_W, X_GW] = 1.0 / (p[P_RHO] * V)
 
 
 @njit(cache=True)
