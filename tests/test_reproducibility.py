@@ -39,7 +39,7 @@ for _ in range(288):
         ekf = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
     ekf.run(U, W, Y)
 z = house.oracle().zone_state()
-print(ekf.x.tobytes().hex(), ekf.P.tobytes().hex(), z.t_air_c.to_numpy().tobytes().hex())
+print(ekf.x.tobytes().hex(), ekf.P.tobytes().hex(), z.t_air_c.to_numpy().tobytes().hex(), house.kpi.tobytes().hex())
 """
 
 

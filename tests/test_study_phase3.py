@@ -135,3 +135,6 @@ def test_welfare_diagnostics_counts_nh3_hours_with_the_heaters_at_capacity():
     # exactly the overlaps on the 1-min grid: NH3 1 h, cold 0.5 h (the heaters' first hour)
     assert d["nh3_hours_heater_at_capacity"] == pytest.approx(1.0, abs=1e-12)
     assert d["below_tnz_hours_heater_at_capacity"] == pytest.approx(0.5, abs=1e-12)
+    # heat by week: the sum of kW x 1 min, by hand (1 h at capacity, 3 h at half of it)
+    assert d["heat_kwh_week_1"] == pytest.approx(cap * 1.0 + 0.5 * cap * 3.0, rel=1e-12)
+    assert "heat_kwh_week_2" not in d  # 4 h lie in week 1 only

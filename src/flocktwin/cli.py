@@ -351,6 +351,10 @@ def _study_phase3(
                     f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h),"
                     f" birds below the TNZ {dg['below_tnz_hours_heater_at_capacity']:.1f} h (of {hours:.1f} h)"
                 )
+                wk = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in dg.items() if k.startswith("heat_kwh_week_"))
+                weeks = [v for _, v in wk]
+                if weeks:
+                    console.print(f"{ctl} {season}, heat by week kWh: " + " / ".join(f"{v:,.0f}" for v in weeks))
     sc = bw["scenarios"]
     console.print(
         f"bandwidth (phase 2, {bw_days:g} d): naive streaming {sc['naive_streaming']['mb_per_day']:,.0f} MB/day ->"

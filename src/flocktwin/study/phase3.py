@@ -71,16 +71,24 @@ def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
     at least 95 % of their capacity; below_tnz_hours_heater_at_capacity: the bird-level
     felt temperature below the band at the same time. In those hours more air for NH3
     costs heat the house does not have, so the two welfare limits cannot both hold with
-    this equipment. [h]"""
+    this equipment. [h]
+
+    heat_kwh_week_<n>: heat delivered in week n of the flock, so that energy can be
+    compared where welfare does not bind (early weeks) and where it does. [kWh]"""
     dt_h = cfg.scenario.log_interval_s / 3600.0  # the truth log's step
+    heat = ts["true_heat_kw"].to_numpy()
     over = ts["true_nh3_ppm"].to_numpy() > cfg.welfare.nh3_max_ppm
-    at_cap = ts["true_heat_kw"].to_numpy() >= 0.95 * cfg.equipment.heaters.capacity_kw
+    at_cap = heat >= 0.95 * cfg.equipment.heaters.capacity_kw
     # the same age band as the time_below_tnz_pct KPI (the kernel scores it in either tnz_mode)
     cold = ts["true_t_bird_eff_c"].to_numpy() < ts["true_target_c"].to_numpy() - cfg.welfare.tnz_below_k
-    return {
+    out = {
         "nh3_hours_heater_at_capacity": float((over & at_cap).sum() * dt_h),
         "below_tnz_hours_heater_at_capacity": float((cold & at_cap).sum() * dt_h),
     }
+    week = (ts["t_s"].to_numpy() // (7 * 86400.0)).astype(int)
+    for n in range(int(week.max()) + 1 if week.size else 0):
+        out[f"heat_kwh_week_{n + 1}"] = float(heat[week == n].sum() * dt_h)
+    return out
 
 
 def _run_one(
