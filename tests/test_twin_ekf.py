@@ -224,3 +224,44 @@ def test_cap_exclusions_keeps_the_worst_minority_and_the_flat_lines():
     # two flags fill the cap: this sample's rejection of channel 5 is readmitted; the
     # flat-lined channel 3 stays out whatever the cap
     assert bad.tolist() == [True, False, False, True, True, False, False]
+
+
+def test_ekf_recovers_a_known_moisture_source_from_the_twins_own_model():
+    # reference: data made by the twin's own dynamics with g_w = 15 g/s (litter evaporation
+    # of the size the testbed shows with chicks); the filter starts from g_w = 0
+    from flocktwin.twin.ekf import EKF, default_noise
+    from flocktwin.twin.model import simulate
+    from flocktwin.twin.observe import initial_state
+
+    cfg = load_preset("default")
+    p = nominal_params(cfg, 15.0, 101325.0)
+    n = 6 * 3600
+    U = np.zeros((n, T.NU))
+    U[:, T.U_SW], U[:, T.U_IN], U[:, T.U_HT] = 0.25, 0.3, 120.0
+    W = np.zeros((n, T.NW))
+    W[:, T.W_TOUT], W[:, T.W_WOUT], W[:, T.W_TWB], W[:, T.W_AGE], W[:, T.W_ACT] = 5.0, 4.0, 2.5, 10.0, 1.0
+    groups = np.repeat(np.arange(T.NYG), [6, 6, 2, 2])
+    x0 = np.zeros(T.NX)
+    x0[T.X_TA], x0[T.X_TW], x0[T.X_CO2], x0[T.X_NH3], x0[T.X_W] = 24.0, 12.0, 1500.0, 5.0, 7.0
+    x0[T.X_M], x0[T.X_MET], x0[T.X_UA], x0[T.X_VE], x0[T.X_GN] = 0.3, 1.0, 1.0, 1.0, 0.05
+    x0[T.X_GW] = 15.0
+    X = simulate(x0, U, W, p, 1.0)[1:]
+    rng = np.random.default_rng(2)
+    sd = np.array([0.045, 0.1, 6.0, 0.3])  # the default tuning's white noise per channel
+    Y = np.array([h(x, p) for x in X])[:, groups] + sd[groups] * rng.standard_normal((n, groups.size))
+    tn = default_noise()
+    xe = np.concatenate([initial_state(Y, groups, W, p, cfg.flock.birds_placed), np.zeros(T.NYG)])
+    assert xe[T.X_GW] == 0.0
+    xe[T.X_MET], xe[T.X_GN] = 1.0, 0.05  # only g_w is unknown here
+    P0 = tn.P0.copy()
+    for i in range(T.NX, T.NX + T.NYG):  # no sensor offsets in these data
+        P0[i, i] = 1e-12
+    e = EKF(x=xe, P=P0, p=p, Qd=tn.Qd, R=tn.R, R_gate=tn.R_gate, tau_b=tn.tau_b, groups=groups)
+    e.run(U, W, Y)
+    err = e.x[T.X_GW] - 15.0
+    sd_gw = np.sqrt(e.P[T.X_GW, T.X_GW])
+    # observable: the prior SD of 10 g/s shrinks below 3 g/s in 6 h (measured 1.9), and the
+    # estimate lies within 3 posterior SDs of the source (measured 13.6 g/s); without g_w in
+    # the dynamics it would stay at 0, 15 g/s off
+    assert sd_gw < 3.0, sd_gw
+    assert abs(err) < 3.0 * sd_gw, (e.x[T.X_GW], sd_gw)
