@@ -16,28 +16,10 @@ import pytest
 
 _SCRIPT = """
 from flocktwin.config import load_preset
-from flocktwin.control import controller_context, load_controller
-from flocktwin.testbed.house import make_house
-from flocktwin.testbed.weather import GHI
-from flocktwin.twin.observe import Observer, start_ekf
-from flocktwin.twin.params import nominal_params
+from flocktwin.study.consistency import rbc_ekf_blocks
 
-cfg = load_preset("default")
-house = make_house(cfg, 1)
-ctl = load_controller("rbc")
-ctl.reset(controller_context(house))
-names = [s.name for s in house.spec.measurements]
-p = nominal_params(cfg, house.weather.annual_mean_c, house.weather.pressure_pa)
-obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
-y = house.advance({}, 1.0)
-ekf = None
-for _ in range(288):
-    u = ctl.step(house.t, y.latest())
-    y = house.advance(u, 300.0)
-    U, W, Y = obs.arrays(names, y.values, house.weather.at(y.t, GHI))
-    if ekf is None:
-        ekf = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
-    ekf.run(U, W, Y)
+for _, house, ekf, _ in rbc_ekf_blocks(load_preset("default"), days=1.0, seed=1):
+    pass
 z = house.oracle().zone_state()
 print(ekf.x.tobytes().hex(), ekf.P.tobytes().hex(), z.t_air_c.to_numpy().tobytes().hex(), house.kpi.tobytes().hex())
 """

@@ -351,8 +351,9 @@ def _study_phase3(
                     f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h),"
                     f" birds below the TNZ {dg['below_tnz_hours_heater_at_capacity']:.1f} h (of {hours:.1f} h)"
                 )
-                wk = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in dg.items() if k.startswith("heat_kwh_week_"))
-                weeks = [v for _, v in wk]
+                weeks = []
+                while f"heat_kwh_week_{len(weeks) + 1}" in dg:
+                    weeks.append(dg[f"heat_kwh_week_{len(weeks) + 1}"])
                 if weeks:
                     console.print(f"{ctl} {season}, heat by week kWh: " + " / ".join(f"{v:,.0f}" for v in weeks))
     sc = bw["scenarios"]

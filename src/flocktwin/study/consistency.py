@@ -14,14 +14,17 @@ is at least 90 % (95 % expected; the margin covers the finite, correlated time p
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from scipy.stats import chi2
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.control import controller_context, load_controller
-from flocktwin.testbed.house import make_house
+from flocktwin.testbed.house import House, make_house
 from flocktwin.testbed.weather import GHI
 from flocktwin.twin import layout as T
+from flocktwin.twin.ekf import EKF
 from flocktwin.twin.observe import Observer, start_ekf
 from flocktwin.twin.params import nominal_params
 
@@ -30,9 +33,10 @@ NIS_GROUPS = ("t", "rh", "co2", "nh3")
 _IDX = (T.X_TA, T.X_W, T.X_CO2, T.X_NH3)
 
 
-def _one_run(cfg: HouseConfig, days: float, seed: int, warmup_h: float) -> tuple[np.ndarray, np.ndarray]:
-    """(NEES series (n, 4), NIS series (n, 4)) of one seeded run, one row per 5-min block
-    after the warm-up (each block holds one NIS sample per group)."""
+def rbc_ekf_blocks(cfg: HouseConfig, days: float, seed: int) -> Iterator[tuple[int, House, EKF, np.ndarray]]:
+    """The testbed under the reference RBC with the default EKF on its measurement stream
+    (blueprint parameters), one 5-min block at a time: (block index, house, filter, the
+    block's NIS sums and counts per group (NYG, 2))."""
     house = make_house(cfg, seed)
     ctl = load_controller("rbc")
     ctl.reset(controller_context(house))
@@ -41,7 +45,6 @@ def _one_run(cfg: HouseConfig, days: float, seed: int, warmup_h: float) -> tuple
     obs = Observer.for_config(cfg, names, house.weather.pressure_pa)
     y = house.advance({}, 1.0)
     ekf = None
-    nees, nis = [], []
     for k in range(int(days * 288)):
         u = ctl.step(house.t, y.latest())
         y = house.advance(u, 300.0)
@@ -50,7 +53,14 @@ def _one_run(cfg: HouseConfig, days: float, seed: int, warmup_h: float) -> tuple
             ekf = start_ekf(obs, Y, W, p, cfg.flock.birds_placed)
         before = ekf.stats[:, :2].copy()
         ekf.run(U, W, Y)
-        d = ekf.stats[:, :2] - before
+        yield k, house, ekf, ekf.stats[:, :2] - before
+
+
+def _one_run(cfg: HouseConfig, days: float, seed: int, warmup_h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(NEES series (n, 4), NIS series (n, 4)) of one seeded run, one row per 5-min block
+    after the warm-up (each block holds one NIS sample per group)."""
+    nees, nis = [], []
+    for k, house, ekf, d in rbc_ekf_blocks(cfg, days, seed):
         if k * 300.0 >= warmup_h * 3600.0:
             Z = house.oracle().zone_state()
             truth = np.array([Z.t_air_c.mean(), 1000.0 * Z.humidity_ratio.mean(), Z.co2_ppm.mean(), Z.nh3_ppm.mean()])

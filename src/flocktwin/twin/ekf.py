@@ -27,7 +27,7 @@ from flocktwin.twin.model import f_into, h_into, h_jacobian_into, jacobian_x
 
 # reassociation lets LLVM vectorise the covariance loops; no "nnan"/"ninf": missing samples
 # are NaN and must stay testable. No "contract": numba fuses multiply-adds differently in a
-# fresh compile and in code loaded from its cache (measured: EKF states 3e-15 apart after
+# fresh compile and in code loaded from its cache (measured: EKF states 2.7e-15 apart after
 # one day), and the closed loop amplifies that into different cycle KPIs, so results
 # depended on the cache state (test_results_do_not_depend_on_the_numba_cache)
 _FAST = {"reassoc", "arcp"}
@@ -354,8 +354,7 @@ def run_ekf(
                     for j in range(n):
                         s += hi * P[i, j] * H[g, j]
             lim = gate * np.sqrt(R_gate[g])
-            use_loo = cnt[g] >= 3
-            if use_loo:
+            if cnt[g] >= 3:
                 _group_sums(gs[g], gs[g + 1], flags, yrow, pos, S)
             judged = 0  # live channels that are not flat-lined: the voters of a group of 3+
             n_dis = 0  # voters failing the profile test (flagged ones included)
@@ -404,7 +403,7 @@ def run_ekf(
             for c in range(gs[g], gs[g + 1]):
                 if np.isnan(yrow[c]):
                     continue
-                judged_c = same[c] <= FLATLINE_SAMPLES
+                judged_c = _voter(c, yrow, same)
                 if void and judged_c:
                     bad_c[c] = False
                 rej[c] += ((1.0 if bad_c[c] else 0.0) - rej[c]) * inv_window
@@ -613,10 +612,6 @@ class EkfTuning:
 # the house mean but a side-wall pattern need not)
 OFFSET_SD = (0.12, 0.5, 70.0, 0.45)
 OFFSET_TAU_S = (6 * 3600.0, 6 * 3600.0, 6 * 3600.0, 6 * 3600.0)
-# moisture source random walk per sqrt(hour): litter evaporation moves with litter moisture
-# and temperature over hours, by about a third of its level in a day [g/s]
-Q_GW_G_S = 3.0
-Q_W_G_KG_S = 0.0045  # humidity ratio model error per sqrt(second) [g/kg]
 
 
 def default_noise(dt: float = 1.0) -> EkfTuning:
@@ -647,14 +642,16 @@ def default_noise(dt: float = 1.0) -> EkfTuning:
     q[T.X_TW] = 0.002**2
     q[T.X_CO2] = 7.0**2
     q[T.X_NH3] = 0.02**2
-    q[T.X_W] = Q_W_G_KG_S**2
+    q[T.X_W] = 0.0045**2
     q[T.X_M] = 0.0  # weight follows the expected growth curve; only theta_met x m^0.75 is observable
     q[T.X_MET] = 0.005**2 / 3600.0
     q[T.X_UA] = 0.005**2 / 3600.0
     q[T.X_GN] = 0.03**2 / 3600.0
     q[T.X_QD] = 0.0  # heat residual kept in the state for studies; inactive by default (overlaps theta_ua)
     q[T.X_VE] = 0.005**2 / 3600.0
-    q[T.X_GW] = Q_GW_G_S**2 / 3600.0
+    # litter evaporation moves with litter moisture and temperature over hours, by about a
+    # third of its level in a day
+    q[T.X_GW] = 3.0**2 / 3600.0
     sd = np.array(OFFSET_SD)
     tau = np.array(OFFSET_TAU_S)
     q[NX:] = 2.0 * sd**2 / tau  # stationary variance sd^2 of the Euler-discretised process
