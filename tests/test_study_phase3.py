@@ -29,8 +29,17 @@ def test_quick_study_writes_plausible_kpis(tmp_path):
     st = json.loads((tmp_path / "study.json").read_text())
     # every scoring key for every controller, season and as-built mode (drawn at the top level)
     assert missing_kpis(st) == []
-    assert st["meta"]["modes"] == ["drawn", "exact"] and set(st["exact"]) == {"rbc", "curve", "mpc"}
-    for ctl in ("rbc", "curve", "mpc"):
+    assert st["meta"]["modes"] == ["drawn", "exact"] and set(st["exact"]) == {"rbc", "curve", "curve_aq", "mpc"}
+    # the MPC against the welfare-matched baseline, per mode and season: ratios of the means
+    for mode in ("drawn", "exact"):
+        for season in ("winter", "summer"):
+            c = st["comparisons"][f"mpc_vs_curve_aq_{mode}"][season]
+            block = st if mode == "drawn" else st["exact"]
+            ratio = (
+                block["mpc"][season]["mean"]["energy_cost_usd"] / block["curve_aq"][season]["mean"]["energy_cost_usd"]
+            )
+            assert c["energy_cost_usd_ratio"] == pytest.approx(ratio, rel=1e-12)
+    for ctl in ("rbc", "curve", "curve_aq", "mpc"):
         for season in ("winter", "summer"):
             assert set(KPI_KEYS) <= set(st["exact"][ctl][season]["mean"])
             assert set(st["price_of_mismatch"][ctl][season]) >= {"time_in_tnz_pct", "energy_cost_usd"}
@@ -41,7 +50,7 @@ def test_quick_study_writes_plausible_kpis(tmp_path):
     assert (tmp_path / "bandwidth.json").is_file()
     assert (tmp_path / "report.md").is_file() and (tmp_path / "kpis.png").stat().st_size > 10_000
     cost = load_preset("default").costs
-    for ctl in ("rbc", "curve", "mpc"):
+    for ctl in ("rbc", "curve", "curve_aq", "mpc"):
         for season in ("winter", "summer"):
             m = st[ctl][season]["mean"]
             # Ross 308 day-2 weight is ~70 g (Aviagen 2022: 44 g at hatch, 213 g at 7 d); the

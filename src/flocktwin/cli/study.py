@@ -275,9 +275,9 @@ def _study_phase3(
     control: object | None,
     modes: tuple[str, ...],
 ) -> None:
-    from flocktwin.study.bandwidth import run_bandwidth
-    from flocktwin.study.phase3 import run_phase3
-    from flocktwin.study.report import text_lines, wrap_lines, write_report
+    from flocktwin.study.phase3 import CONTROLLERS
+    from flocktwin.study.report import wrap_lines
+    from flocktwin.study.run import run_study
 
     cfg = _config(preset, None, {})
     if n_seeds < 1 or workers < 1:
@@ -285,60 +285,31 @@ def _study_phase3(
         raise typer.Exit(2)
     seeds = tuple(range(1, n_seeds + 1))
     console.print(
-        f"[bold]phase 3[/bold]: rbc, curve, mpc x winter, summer x seeds {list(seeds)} x as-built {list(modes)},"
-        f" {days:g} d each ({workers} workers)"
+        f"[bold]phase 3[/bold]: {', '.join(CONTROLLERS)} x winter, summer x seeds {list(seeds)} x as-built"
+        f" {list(modes)}, {days:g} d each ({workers} workers)"
     )
+    bw_days, outage = (1.0, 6.0) if quick else (7.0, 24.0)
     with _progress() as prog:
-        task = prog.add_task("phase 3: closed loop", total=1.0)
-        st = run_phase3(
+        tasks: dict[str, object] = {}
+
+        def cb(stage: str, frac: float) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=1.0)
+            prog.update(tasks[stage], completed=frac)  # type: ignore[arg-type]
+
+        res = run_study(
             cfg,
+            out,
             seeds=seeds,
             days=days,
-            out=out,
-            workers=workers,
-            progress=lambda f: prog.update(task, completed=f),
-            control=control,
             modes=modes,
+            control=control,  # type: ignore[arg-type]
+            bandwidth_days=bw_days,
+            outage_h=outage,
+            workers=workers,
+            progress=cb,
         )
-        bw_days, outage = (1.0, 6.0) if quick else (7.0, 24.0)
-        task2 = prog.add_task(f"phase 2 row: bandwidth over {bw_days:g} d", total=1.0)
-        bw = run_bandwidth(
-            cfg, days=bw_days, seed=1, outage_h=outage, progress=lambda f: prog.update(task2, completed=f)
-        )
-    st["bandwidth"] = bw
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bandwidth.json").write_text(json.dumps(bw, indent=2))
-    paths = write_report(st, out)
-    lines = text_lines(st)
-    for season, e in st.get("mpc", {}).items():  # type: ignore[union-attr]
-        m = e.get("mpc", {})
-        if m:
-            lines.append(
-                f"mpc {season}: solves {m['solves']:.0f}, softened {m['softened_solves']:.0f}, slack used"
-                f" {m['slack_used_solves']:.0f}, solve median {m['solve_ms_median']:.2f} ms,"
-                f" p99 {m['solve_ms_p99']:.2f} ms"
-            )
-    for ctl in ("rbc", "curve", "mpc"):
-        for season, e in st.get(ctl, {}).items():  # type: ignore[union-attr]
-            dg = e.get("diagnostics", {})
-            if dg:
-                hours = 0.01 * e["mean"]["time_below_tnz_pct"] * 24.0 * e["mean"]["simulated_days"]
-                lines.append(
-                    f"{ctl} {season}, heaters at >= 95 % of capacity: NH3 over its limit"
-                    f" {dg['nh3_hours_heater_at_capacity']:.1f} h (of {e['mean']['nh3_hours_over_20ppm']:.1f} h),"
-                    f" birds below the TNZ {dg['below_tnz_hours_heater_at_capacity']:.1f} h (of {hours:.1f} h)"
-                )
-                weeks = [v for k, v in sorted(dg.items()) if k.startswith("heat_kwh_week_")]
-                if weeks:
-                    lines.append(f"{ctl} {season}, heat by week kWh: " + " / ".join(f"{v:,.0f}" for v in weeks))
-    sc = bw["scenarios"]
-    lines.append(
-        f"bandwidth (phase 2, {bw_days:g} d): naive streaming {sc['naive_streaming']['mb_per_day']:,.0f} MB/day ->"
-        f" edge-first {sc['edge_first']['mb_per_day']:,.2f} MB/day, {sc['edge_first']['records_lost']} lost;"
-        " reference design 5,400 -> 180 MB/day"
-    )
-    lines.append(f"wrote {paths['study']}, {paths['report']}, {paths['plot']}, {out / 'bandwidth.json'}")
-    for ln in wrap_lines(lines, 80):
+    for ln in wrap_lines(res.lines, 80):
         typer.echo(ln)
 
 

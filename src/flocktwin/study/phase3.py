@@ -12,19 +12,20 @@ import datetime as dt
 import logging
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
+from flocktwin.config.control import ControlConfig
 from flocktwin.config.models import HouseConfig
+from flocktwin.study.results import RunRow, SeasonAggregate, StudyResult
 from flocktwin.testbed.kpis import KPI_KEYS
 
 log = logging.getLogger(__name__)
 
-CONTROLLERS = ("rbc", "curve", "mpc")
+CONTROLLERS = ("rbc", "curve", "curve_aq", "mpc")
 SEASONS = {"winter": dt.date(2021, 1, 10), "summer": dt.date(2021, 7, 1)}
 # Table II of the reference design (RBC -> hybrid MPC), per 42-day cycle
 REFERENCE = {
@@ -87,11 +88,10 @@ def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
     return out
 
 
-def _run_one(
-    cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_json: str | None = None
-) -> dict[str, object]:
+def _run_one(cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_json: str | None = None) -> RunRow:
     """One closed-loop cycle (runs in a worker process)."""
     from flocktwin.control import load_controller
+    from flocktwin.control.mpc_controller import MPCController
     from flocktwin.study.closed_loop import run_closed_loop
     from flocktwin.study.outputs import plot_overview
 
@@ -105,26 +105,29 @@ def _run_one(
     ctl = load_controller(spec.controller, control)
     t0 = time.perf_counter()
     res = run_closed_loop(cfg, ctl, seed=spec.seed, planner=spec.controller == "mpc")
-    row: dict[str, object] = {
-        "controller": spec.controller,
-        "season": spec.season,
-        "mode": spec.mode,
-        "seed": spec.seed,
-        "start": str(spec.start),
-        "days": spec.days,
-        "wall_s": time.perf_counter() - t0,
-        "kpis": res.kpis,
-    }
-    row["diagnostics"] = welfare_diagnostics(res.timeseries(), cfg)
-    if hasattr(ctl, "slack_summary"):
-        row["mpc"] = ctl.slack_summary()  # type: ignore[attr-defined]
-        row["mpc"]["clamp_events"] = float(len(ctl.clamp_events))  # type: ignore[attr-defined]
-        row["mpc"]["plans_refused"] = float(len(ctl.plan_rejections))  # type: ignore[attr-defined]
+    wall = time.perf_counter() - t0
+    mpc = None
+    if isinstance(ctl, MPCController):
+        mpc = {**ctl.slack_summary(), "clamp_events": float(len(ctl.clamp_events))}
+        mpc["plans_refused"] = float(len(ctl.plan_rejections))
+    plot_name = None
     if out is not None and plot:
         path = Path(out) / f"{spec.controller}-{spec.season}-{spec.mode}-s{spec.seed}.png"
         plot_overview(res, path)
-        row["plot"] = path.name
-    return row
+        plot_name = path.name
+    return RunRow(
+        controller=spec.controller,
+        season=spec.season,
+        mode=spec.mode,
+        seed=spec.seed,
+        start=str(spec.start),
+        days=spec.days,
+        wall_s=wall,
+        kpis=res.kpis,
+        diagnostics=welfare_diagnostics(res.timeseries(), cfg),
+        mpc=mpc,
+        plot=plot_name,
+    )
 
 
 def run_phase3(
@@ -136,12 +139,15 @@ def run_phase3(
     out: Path | None = None,
     workers: int = 2,
     progress: Callable[[float], None] | None = None,
-    control: object | None = None,
+    control: ControlConfig | None = None,
     modes: tuple[str, ...] = ("drawn",),
-) -> dict[str, object]:
+    executor: Executor | None = None,
+) -> StudyResult:
     """Run every (controller, season, seed, as-built mode) and aggregate. Writes plots into
-    ``out``. ``control`` (a ``ControlConfig``) configures the MPC; ``modes`` picks the
-    as-built houses (``drawn``, ``exact`` or both; the first is the study's primary)."""
+    ``out``. ``control`` configures the MPC; ``modes`` picks the as-built houses (``drawn``,
+    ``exact`` or both; the first is the study's primary). The cycles run on ``executor`` (any
+    ``concurrent.futures`` executor, e.g. Dask's ``Client.get_executor()``), else on a
+    process pool of ``workers`` (in this process with ``workers=1``)."""
     seasons = seasons or SEASONS
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
@@ -156,109 +162,104 @@ def run_phase3(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     cfg_json = cfg.model_dump_json()
-    rows: list[dict[str, object]] = []
+    rows: list[RunRow] = []
     t0 = time.perf_counter()
     first = {(sp.controller, sp.season, sp.mode): sp.seed for sp in reversed(specs)}
-    control_json = control.model_dump_json() if control is not None else None  # type: ignore[attr-defined]
+    control_json = control.model_dump_json() if control is not None else None
     args = [
         (cfg_json, sp, str(out) if out else None, first[(sp.controller, sp.season, sp.mode)] == sp.seed, control_json)
         for sp in specs
     ]
-    if workers <= 1:
+    if executor is None and workers <= 1:
         for i, a in enumerate(args):
             rows.append(_run_one(*a))
             if progress:
                 progress((i + 1) / len(args))
     else:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
+        ex = executor or ProcessPoolExecutor(max_workers=workers)
+        try:
             futs = [ex.submit(_run_one, *a) for a in args]
             for i, fut in enumerate(as_completed(futs)):
                 rows.append(fut.result())
                 if progress:
                     progress((i + 1) / len(args))
+        finally:
+            if executor is None:
+                ex.shutdown()
     return aggregate(rows, cfg, seeds, days, seasons, time.perf_counter() - t0, modes)
 
 
-def _per_controller(rows: list[dict[str, object]], seasons: dict[str, dt.date]) -> dict[str, dict[str, object]]:
-    """{controller: {season: {mean, std, n, diagnostics, mpc}}} over the seeds of ``rows``."""
-    out: dict[str, dict[str, object]] = {}
-    for ctl in sorted({str(r["controller"]) for r in rows}):
-        per: dict[str, object] = {}
+COMPARISON_KEYS = ("energy_total_kwh", "energy_heat_kwh", "electricity_kwh", "energy_cost_usd", "co2e_kg")
+
+
+def _per_controller(rows: list[RunRow], seasons: dict[str, dt.date]) -> dict[str, dict[str, SeasonAggregate]]:
+    """{controller: {season: aggregate}} over the seeds of ``rows``."""
+    out: dict[str, dict[str, SeasonAggregate]] = {}
+    for ctl in sorted({r.controller for r in rows}):
+        per = {}
         for season in seasons:
-            rs = [r for r in rows if r["controller"] == ctl and r["season"] == season]
-            if not rs:
-                continue
-            keys = list(rs[0]["kpis"].keys())  # type: ignore[union-attr]
-            vals = {k: np.array([float(r["kpis"][k]) for r in rs]) for k in keys}  # type: ignore[index]
-            entry: dict[str, object] = {
-                "mean": {k: float(v.mean()) for k, v in vals.items()},
-                "std": {k: float(v.std(ddof=1)) if v.size > 1 else 0.0 for k, v in vals.items()},
-                "n": len(rs),
-            }
-            if "diagnostics" in rs[0]:
-                dk = rs[0]["diagnostics"].keys()  # type: ignore[union-attr]
-                entry["diagnostics"] = {k: float(np.mean([float(r["diagnostics"][k]) for r in rs])) for k in dk}  # type: ignore[index]
-            if "mpc" in rs[0]:
-                mk = rs[0]["mpc"].keys()  # type: ignore[union-attr]
-                entry["mpc"] = {k: float(np.mean([float(r["mpc"][k]) for r in rs])) for k in mk}  # type: ignore[index]
-            per[season] = entry
+            rs = [r for r in rows if r.controller == ctl and r.season == season]
+            if rs:
+                per[season] = SeasonAggregate.of(rs)
         out[ctl] = per
     return out
 
 
 def aggregate(
-    rows: list[dict[str, object]],
+    rows: list[RunRow],
     cfg: HouseConfig,
     seeds: tuple[int, ...],
     days: float,
     seasons: dict[str, dt.date],
     wall_s: float,
     modes: tuple[str, ...] = ("drawn",),
-) -> dict[str, object]:
-    """study.json: the primary mode's aggregates at the top level (``study[controller][season]``),
-    every further mode under its name, and the price of mismatch (drawn minus exact) when
-    both ran."""
-    study: dict[str, object] = {
-        "meta": {
-            "preset": cfg.name,
-            "weather": cfg.weather.source,
-            "seeds": list(seeds),
-            "days": days,
-            "seasons": {k: str(v) for k, v in seasons.items()},
-            "modes": list(modes),
-            "primary_mode": modes[0],
-            "wall_s": wall_s,
-            "energy_note": "energy_total_kwh = heat delivered (propane, LHV) + electricity, carriers mixed;"
-            " compare energy_cost_usd and co2e_kg. The reference design does not say what its 4,200 kWh counts",
-        },
-        "reference": {k: {"rbc": a, "hybrid_mpc": b} for k, (a, b) in REFERENCE.items()},
-        "goals": GOALS,
-        "runs": sorted(
-            rows,
-            key=lambda r: (str(r.get("mode", "drawn")), str(r["controller"]), str(r["season"]), int(r["seed"])),  # type: ignore[call-overload]
-        ),
+) -> StudyResult:
+    """The study's result: aggregates per mode, the price of mismatch (drawn minus exact,
+    when both ran) and the MPC against ``curve_aq`` (ratios of means, when both ran)."""
+    meta: dict[str, object] = {
+        "preset": cfg.name,
+        "weather": cfg.weather.source,
+        "seeds": list(seeds),
+        "days": days,
+        "seasons": {k: str(v) for k, v in seasons.items()},
+        "modes": list(modes),
+        "primary_mode": modes[0],
+        "wall_s": wall_s,
+        "energy_note": "energy_total_kwh = heat delivered (propane, LHV) + electricity, carriers mixed;"
+        " compare energy_cost_usd and co2e_kg. The reference design does not say what its 4,200 kWh counts",
     }
-    by_mode = {m: _per_controller([r for r in rows if r.get("mode", "drawn") == m], seasons) for m in modes}
-    study.update(by_mode[modes[0]])
-    for m in modes[1:]:
-        study[m] = by_mode[m]
+    by_mode = {m: _per_controller([r for r in rows if r.mode == m], seasons) for m in modes}
+    price: dict[str, dict[str, dict[str, float]]] = {}
     if "drawn" in by_mode and "exact" in by_mode:
-        price: dict[str, object] = {}
         for ctl, per in by_mode["drawn"].items():
             for season, e in per.items():
                 ex = by_mode["exact"].get(ctl, {}).get(season)
-                if ex is None:
+                if ex is not None:
+                    price.setdefault(ctl, {})[season] = {k: e.mean[k] - ex.mean[k] for k in MISMATCH_KEYS}
+    comparisons: dict[str, dict[str, dict[str, float]]] = {}
+    for mode, per in by_mode.items():
+        if "mpc" in per and "curve_aq" in per:
+            for season in seasons:
+                a, b = per["mpc"].get(season), per["curve_aq"].get(season)
+                if a is None or b is None:
                     continue
-                price.setdefault(ctl, {})[season] = {  # type: ignore[union-attr]
-                    k: float(e["mean"][k] - ex["mean"][k])
-                    for k in MISMATCH_KEYS  # type: ignore[index]
-                }
-        study["price_of_mismatch"] = price
-    return study
+                c = {f"{k}_ratio": a.mean[k] / b.mean[k] if b.mean[k] else float("nan") for k in COMPARISON_KEYS}
+                for k in ("nh3_hours_over_20ppm", "co2_hours_over_3000ppm", "time_in_tnz_pct"):
+                    c[f"{k}_difference"] = a.mean[k] - b.mean[k]
+                comparisons.setdefault(f"mpc_vs_curve_aq_{mode}", {})[season] = c
+    return StudyResult(
+        meta=meta,
+        reference={k: {"rbc": a, "hybrid_mpc": b} for k, (a, b) in REFERENCE.items()},
+        goals=GOALS,
+        runs=sorted(rows, key=lambda r: (r.mode, r.controller, r.season, r.seed)),
+        aggregates=by_mode,
+        price_of_mismatch=price,
+        comparisons=comparisons,
+    )
 
 
 def missing_kpis(study: dict[str, object]) -> list[str]:
-    """KPI keys of kpis.json absent from any aggregate (for tests and sanity)."""
+    """KPI keys of kpis.json absent from any aggregate of a study.json (for tests and sanity)."""
     miss = []
     for ctl in CONTROLLERS:
         for season, entry in study.get(ctl, {}).items():  # type: ignore[union-attr]
