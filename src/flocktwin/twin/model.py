@@ -17,6 +17,11 @@ and drinker evaporation, which no blueprint gives and which dominates with chick
 wet litter). theta_met, theta_ua, theta_vent, the NH3 emission rate and g_w are
 random-walk states for the EKF.
 
+Hybrid: when ``p`` carries a residual block after its NP physics entries, ``f`` adds the
+learned correction M z(φ) of :mod:`twin.residual.kernel` and the Jacobians add its exact
+derivative (the MLP's analytic Jacobian), so the EKF, RK4 and the MPC's LTV stages run the
+hybrid model unchanged.
+
 Compiled with numba so the 1-Hz EKF costs microseconds; call the functions with numpy
 arrays from Python as well.
 """
@@ -44,7 +49,6 @@ from flocktwin.twin.layout import (
     P_LAT,
     P_PAD_ETA,
     P_PATM,
-    P_QLEAK,
     P_QSW,
     P_QTU,
     P_RHO,
@@ -82,28 +86,10 @@ from flocktwin.twin.layout import (
     Y_RH,
     Y_T,
 )
+from flocktwin.twin.residual.kernel import has_residual, residual_add_f, residual_add_jue, residual_add_jx
+from flocktwin.twin.terms import CO2_HOUSE_M3_H_HPU, CP_OVER_HFG_G, LATENT_J_G, _bio, flows
 
-CO2_HOUSE_M3_H_HPU = 0.180  # Pedersen et al. (2008), house level, birds >= 0.5 kg
-LATENT_J_G = 2450.0
-CP_OVER_HFG_G = 1006.0 / 2450.0  # g water per kg air per K of evaporative cooling
-
-
-@njit(cache=True)
-def _bio(x, w, p):
-    """Flock heat terms: (n_birds, hpu*activity, sensible/hpu, total/hpu, d sens/dT, d tot/dT)."""
-    age = w[W_AGE]
-    nb = p[P_BIRDS] * max(1.0 - p[P_SURV] * age, 0.0)
-    m = max(x[X_M], 0.01)
-    hpa = 10.62 * m**0.75 / 1000.0 * w[W_ACT]
-    t = x[X_TA]
-    tot = 1000.0 + 20.0 * (20.0 - t)
-    sens = 0.61 * tot - 0.228 * t * t
-    dsens = -12.2 - 0.456 * t
-    dtot = -20.0
-    if sens < 0.0:
-        sens = 0.0
-        dsens = 0.0
-    return nb, hpa, sens, tot, dsens, dtot
+__all__ = ["CO2_HOUSE_M3_H_HPU", "CP_OVER_HFG_G", "LATENT_J_G", "flows"]
 
 
 @njit(cache=True)
@@ -112,16 +98,6 @@ def _growth(age, p):
     d = int(min(max(age, 0.0), 69.0))
     g0 = p[P_TABLE + d + 1] - p[P_TABLE + d]
     return g0 / 86400.0
-
-
-@njit(cache=True)
-def flows(x, u, p):
-    """Total and tunnel ventilation flow, fan flow scaled by the calibrated effectiveness
-    and the EKF's ventilation multiplier. [m³/s]"""
-    ev = p[P_VENT_EFF] * x[X_VE]
-    qtu = ev * p[P_QTU] * u[U_TU]
-    qv = ev * p[P_QSW] * u[U_SW] + qtu + p[P_QLEAK]
-    return qv, qtu
 
 
 @njit(cache=True)
@@ -156,6 +132,8 @@ def f_into(t, x, u, w, p, dx):
     latent_g = p[P_LAT] * th * nb * hpa * (tot - sens) / LATENT_J_G + q_heat * p[P_HEAT_H2O] * 1000.0 + x[X_GW]
     dx[X_W] = (qv * (w[W_WOUT] - x[X_W]) + qtu * pad * dwb * CP_OVER_HFG_G + latent_g / p[P_RHO]) / V
     dx[X_M] = _growth(w[W_AGE], p)
+    if has_residual(p):
+        residual_add_f(x, u, w, p, dx)
 
 
 @njit(cache=True)
@@ -199,6 +177,8 @@ def jacobian_x(x, u, w, p, A):
     A[X_W, X_M] = th * nb * dhpa_dm * lat * kl
     A[X_W, X_MET] = nb * hpa * lat * kl
     A[X_W, X_GW] = 1.0 / (p[P_RHO] * V)
+    if has_residual(p):
+        residual_add_jx(x, u, w, p, A)
 
 
 @njit(cache=True)
@@ -246,6 +226,8 @@ def jacobians(t, x, u, w, p):
     E[X_W, W_TWB] = -qtu * pad * CP_OVER_HFG_G / V
     E[X_W, W_ACT] = th * nb * hpa * lat * kl / max(w[W_ACT], 1e-9)
     E[X_W, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * lat * kl if nb > 0 else 0.0
+    if has_residual(p):
+        residual_add_jue(x, u, w, p, B, E)
     return A, B, E
 
 
