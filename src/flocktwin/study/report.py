@@ -22,6 +22,7 @@ WIDTH = 80
 TABLE_ROWS = (
     ("time_in_tnz_pct", "TNZ, bird level %"),
     ("time_in_tnz_all_zones_pct", "TNZ, every zone %"),
+    ("time_in_rh_adjusted_tnz_pct", "TNZ, RH-adjusted %"),
     ("nh3_hours_over_20ppm", "NH3 > 20 ppm, birds h"),
     ("nh3_hours_over_20ppm_any_zone", "NH3 > 20 ppm, any zone h"),
     ("nh3_dose_ppm_h", "NH3 dose > 20 ppm, ppm h"),

@@ -18,6 +18,7 @@ import pandas as pd
 
 from flocktwin.config.models import CostConfig, HouseConfig
 from flocktwin.testbed import layout as L
+from flocktwin.testbed.physics.birds import humidity_adjusted_target
 
 KPI_KEYS = (
     "time_in_tnz_pct",
@@ -43,6 +44,7 @@ KPI_KEYS = (
     "nh3_dose_ppm_h_any_zone",
     "rh_hours_below_45pct_week1",
     "eu_rh48_hours_over_70pct",
+    "time_in_rh_adjusted_tnz_pct",
     # energy by carrier, cost and emissions
     "propane_litres",
     "propane_kwh_lhv",
@@ -89,6 +91,17 @@ def eu_rh48_hours(log: pd.DataFrame, n_zones: int) -> float:
     t48 = pd.Series(log["t_out_c"].to_numpy()).rolling(n).mean().to_numpy()
     bad = (rh48 > EU_RH48_PCT) & (t48 < EU_RH48_OUTDOOR_C)
     return float(bad.sum() * step / 3600.0)
+
+
+def rh_adjusted_tnz_pct(log: pd.DataFrame, below_k: float, above_k: float) -> float:
+    """Share of time the bird-level felt temperature lies within the welfare margins of
+    Ross's humidity-adjusted target at the bird-level RH and mean body weight (the log's
+    interval means; chicks at 40 % RH need ~6 K more than at 70 %). [%]"""
+    if log.empty:
+        return 0.0
+    tgt = humidity_adjusted_target(log["body_mass_g"].to_numpy(), log["rh_pct"].to_numpy())
+    tb = log["t_bird_eff_c"].to_numpy()
+    return float(100.0 * np.mean((tb >= tgt - below_k) & (tb <= tgt + above_k)))
 
 
 def electricity_price(costs: CostConfig, t_s: np.ndarray) -> np.ndarray:
@@ -169,6 +182,7 @@ def compute_kpis(x: KpiInputs) -> dict[str, float]:
         "nh3_dose_ppm_h_any_zone": k[L.K_NH3_DOSE_ANY] / 3600.0,
         "rh_hours_below_45pct_week1": k[L.K_RH_LOW_WK1] / 3600.0,
         "eu_rh48_hours_over_70pct": eu_rh48_hours(x.log, cfg.geometry.n_zones),
+        "time_in_rh_adjusted_tnz_pct": rh_adjusted_tnz_pct(x.log, cfg.welfare.tnz_below_k, cfg.welfare.tnz_above_k),
         "propane_litres": fuel_l,
         "propane_kwh_lhv": k[L.K_FUEL_KG] * x.lhv_j_kg / 3.6e6,
         "electricity_kwh": elec_kwh,

@@ -91,6 +91,25 @@ ROSS_DAILY_INTAKE_G = np.array(
 # Ross Broiler Handbook (2018), whole-house brooding at 60-70 % RH: target air temperature.
 ROSS_TARGET_DAYS = np.array([0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 70], dtype=np.float64)
 ROSS_TARGET_C = np.array([30, 28, 27, 26, 25, 24, 23, 22, 21, 20, 20], dtype=np.float64)
+# Aviagen Ross pocket guide / Broiler Management Handbook (2018), Mitchell/SRUC formula: the
+# dry-bulb temperature that gives the target (apparent equivalent) temperature at each RH,
+# by body weight. Rows: body weight [g]; columns: RH [%]; values [°C].
+RH_TARGET_WEIGHT_G = np.array([44, 100, 180, 290, 425, 590, 790, 1015, 1260, 1530], dtype=np.float64)
+RH_TARGET_RH_PCT = np.array([40.0, 50.0, 60.0, 70.0])
+RH_TARGET_C = np.array(
+    [
+        [36.0, 33.2, 30.8, 29.2],
+        [33.7, 31.2, 28.9, 27.3],
+        [32.5, 29.9, 27.7, 26.0],
+        [31.3, 28.6, 26.7, 25.0],
+        [30.2, 27.8, 25.7, 24.0],
+        [29.0, 26.8, 24.8, 23.0],
+        [27.7, 25.5, 23.6, 21.9],
+        [26.9, 24.7, 22.7, 21.3],
+        [25.7, 23.5, 21.7, 20.2],
+        [24.8, 22.7, 20.7, 19.3],
+    ]
+)
 # SKOV chill factors by age (relative wind-chill sensitivity), days and factor.
 CHILL_DAYS = np.array([0, 7, 14, 21, 28, 35, 42, 49, 70], dtype=np.float64)
 CHILL_FACTOR = np.array([8.0, 7.0, 6.0, 4.5, 3.5, 3.3, 3.0, 2.5, 2.5], dtype=np.float64)
@@ -194,6 +213,22 @@ def cigr_sensible_heat_house(mass_kg, t_c):
 def ross_target_temperature(age_d):
     """Ross 308 target air temperature for whole-house brooding. [°C]"""
     return np.interp(age_d, ROSS_TARGET_DAYS, ROSS_TARGET_C)
+
+
+def humidity_adjusted_target(body_mass_g, rh_pct):
+    """Ross's humidity-adjusted target dry-bulb temperature (:data:`RH_TARGET_C`), bilinear
+    in body weight and RH; outside the table (40-70 % RH, 44-1530 g) its edge applies. [°C]
+
+    body_mass_g: mean body weight [g]; rh_pct: relative humidity at bird level [%]; arrays
+    broadcast."""
+    m = np.clip(np.asarray(body_mass_g, dtype=float), RH_TARGET_WEIGHT_G[0], RH_TARGET_WEIGHT_G[-1])
+    rh = np.clip(np.asarray(rh_pct, dtype=float), RH_TARGET_RH_PCT[0], RH_TARGET_RH_PCT[-1])
+    i = np.clip(np.searchsorted(RH_TARGET_WEIGHT_G, m, side="right") - 1, 0, RH_TARGET_WEIGHT_G.size - 2)
+    j = np.clip(np.searchsorted(RH_TARGET_RH_PCT, rh, side="right") - 1, 0, RH_TARGET_RH_PCT.size - 2)
+    a = (m - RH_TARGET_WEIGHT_G[i]) / (RH_TARGET_WEIGHT_G[i + 1] - RH_TARGET_WEIGHT_G[i])
+    b = (rh - RH_TARGET_RH_PCT[j]) / (RH_TARGET_RH_PCT[j + 1] - RH_TARGET_RH_PCT[j])
+    T = RH_TARGET_C
+    return (1 - a) * ((1 - b) * T[i, j] + b * T[i, j + 1]) + a * ((1 - b) * T[i + 1, j] + b * T[i + 1, j + 1])
 
 
 @njit(cache=True)
