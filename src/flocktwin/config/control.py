@@ -93,6 +93,14 @@ class MpcConfig(_Strict):
         " (transitional ventilation: late-flock NH3 in winter needs more air than the side walls move). 0 turns it"
         " off; measured in docs/mpc.md. [-]",
     )
+    tunnel_heat_lockout_day: float = Field(
+        14.0,
+        ge=0,
+        le=60,
+        description="From this flock age, in tunnel mode, stages whose tunnel fans run (>= 5 %) get no heat:"
+        " past brooding (an assumption: day 14, the end of the usual 10-14 day brooding period) heat blown"
+        " out by tunnel fans is waste; the house is warmed by running less air. 60 turns it off. [d]",
+    )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(
         3e-4,

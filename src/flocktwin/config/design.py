@@ -62,7 +62,10 @@ class InletConfig(_Strict):
 
 
 class HeaterConfig(_Strict):
-    """Unvented propane heaters: combustion CO2 and water stay in the house."""
+    """Propane heaters. Unvented (the default, the usual broiler-house brooder and forced-air
+    heater): all of the fuel's heat and its combustion CO2 and water stay in the house.
+    Vented (direct-vent, sealed combustion): the products leave through the flue with part
+    of the heat."""
 
     brooder_count: int = Field(16, ge=0, le=200, description="Radiant brooders. [-]")
     brooder_kw: float = Field(9.0, ge=0, le=50, description="Heat output per brooder. [kW]")
@@ -76,6 +79,19 @@ class HeaterConfig(_Strict):
     fuel_density_kg_l: float = Field(0.508, gt=0.1, le=1.5, description="Liquid propane density. [kg/L]")
     delay_s: float = Field(20.0, ge=0, le=600, description="Ignition dead time. [s]")
     rate_pct_s: float = Field(50.0, gt=0, le=1000, description="Output slew rate. [%/s]")
+    vented: bool = Field(False, description="Direct-vent heaters: no combustion CO2 or water in the house.")
+    vented_efficiency: float = Field(
+        0.80,
+        gt=0.3,
+        le=1.0,
+        description="Heat delivered per unit of fuel LHV of a vented heater (flue loss); 0.80 is the usual"
+        " thermal efficiency of power-vented gas unit heaters (an assumption; docs/testbed.md). [-]",
+    )
+
+    @property
+    def efficiency(self) -> float:
+        """Heat delivered to the house per unit of fuel heat (LHV). [-]"""
+        return self.vented_efficiency if self.vented else 1.0
 
     @property
     def capacity_kw(self) -> float:

@@ -27,6 +27,7 @@ from flocktwin.twin import layout as T
 from flocktwin.twin.observe import forecast_disturbances
 
 PAD_MIN_TUNNEL = 0.02  # pads need tunnel flow: below this tunnel share they only wet the litter [-]
+TUNNEL_HEAT_LOCKOUT = 0.05  # tunnel share from which a stage past brooding gets no heat in tunnel mode [-]
 
 
 @dataclass
@@ -165,6 +166,8 @@ class MpcPolicy:
         )
         eq = context.equipment
         self.heater_kw = eq.heaters.capacity_kw
+        # the tariff prices heat from an unvented heater; a vented one burns more per kWh delivered
+        self.heater_eff = eq.heaters.efficiency
         lim = {s.name: (s.min, s.max) for s in context.spec.inputs}
         # QP bounds: equipment limits intersected with the contract's ranges
         self.u_lo = np.zeros(NUQ)
@@ -276,7 +279,7 @@ class MpcPolicy:
             float(b),
             tariff.electricity_peak_per_kwh,
             tariff.electricity_per_kwh,
-            tariff.fuel_per_kwh_heat,
+            tariff.fuel_per_kwh_heat / self.heater_eff,
             self.power_kw[0],
             self.power_kw[1],
             self.pump_kw,
@@ -307,6 +310,12 @@ class MpcPolicy:
             ramp = state.u_prev[Q_TU] - m.max_rate_per_step[Q_TU] * const["steps"]
             u_hi[:, Q_TU] = np.maximum(ramp, cap)
             u_hi[:, Q_PAD] = np.maximum(state.u_prev[Q_PAD] - m.max_rate_per_step[Q_PAD] * const["steps"], 0.0)
+        elif t_s / 86400.0 >= m.tunnel_heat_lockout_day:
+            # tunnel mode past brooding: no heat where the linearisation runs tunnel fans (ramped
+            # down within the heater's rate limit so the QP stays feasible)
+            tun = Ubar[:, Q_TU] >= TUNNEL_HEAT_LOCKOUT
+            ramp = np.maximum(state.u_prev[Q_HT] - m.max_rate_per_step[Q_HT] * const["steps"], 0.0)
+            u_hi[tun, Q_HT] = np.minimum(u_hi[tun, Q_HT], ramp[tun])
         d = StageData(
             Ad=Ad,
             Bd=Bd,

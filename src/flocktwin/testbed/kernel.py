@@ -328,9 +328,9 @@ def run_kernel(
         q_brood = min(q_heat, P.brooder_w)
         q_forced = q_heat - q_brood
         n_forced = np.ceil(q_forced / P.forced_unit_w - 1e-9) if q_forced > 0 else 0.0
-        fuel = q_heat / P.lhv
-        co2_comb = fuel * CO2_KG_PER_KG_PROPANE / RHO_CO2 / nz
-        w_comb = fuel * H2O_KG_PER_KG_PROPANE / nz
+        fuel = q_heat / (P.lhv * P.heater_eff)
+        co2_comb = P.heater_products * fuel * CO2_KG_PER_KG_PROPANE / RHO_CO2 / nz
+        w_comb = P.heater_products * fuel * H2O_KG_PER_KG_PROPANE / nz
 
         # --- birds (bird-weighted effective temperature from the previous state)
         m = G[G_MASS]

@@ -77,6 +77,8 @@ class KernelParams(NamedTuple):
     forced_fan_kw: float
     brooder_rad: float
     lhv: float
+    heater_eff: float  # heat delivered per unit of fuel LHV [-]
+    heater_products: float  # 1: combustion CO2 and water stay in the house, 0: vented [-]
     act_rate: np.ndarray  # fraction/s
     birds_placed: float
     heat_scale: float
@@ -306,6 +308,8 @@ def build_params(
         forced_fan_kw=heaters.forced_air_fan_kw,
         brooder_rad=heaters.brooder_radiant_fraction,
         lhv=heaters.fuel_lhv_mj_kg * 1e6,
+        heater_eff=heaters.efficiency,
+        heater_products=0.0 if heaters.vented else 1.0,
         act_rate=act_rate,
         birds_placed=float(fk.birds_placed),
         heat_scale=fk.heat_scale,

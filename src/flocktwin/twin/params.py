@@ -84,8 +84,10 @@ def nominal_params(design: HouseDesign, t_ground_c: float = 15.0, pressure_pa: f
     p[T.P_BIRDS] = design.flock.birds_placed
     # propane: 3 mol CO2 (1.84 kg/m3) and 4 mol H2O per mol, per joule of heat
     lhv = eq.heaters.fuel_lhv_mj_kg * 1e6  # the fuel's datasheet value [J/kg]
-    p[T.P_HEAT_CO2] = (3 * 44.01 / 44.10) / 1.84 / lhv
-    p[T.P_HEAT_H2O] = (4 * 18.015 / 44.10) / lhv
+    # combustion products per joule delivered (none in the house from vented heaters)
+    products = 0.0 if eq.heaters.vented else 1.0
+    p[T.P_HEAT_CO2] = products * (3 * 44.01 / 44.10) / 1.84 / lhv
+    p[T.P_HEAT_H2O] = products * (4 * 18.015 / 44.10) / lhv
     p[T.P_CO2_OUT] = CO2_OUTDOOR_PPM
     p[T.P_PATM] = pressure_pa
     p[T.P_VENT_EFF] = 1.0
