@@ -26,6 +26,20 @@ Cloud messages are handled between control steps, in the gateway's thread:
 - a ``ParameterUpdate`` is acknowledged with an event and not applied (model updates go
   through commissioning, not the link).
 
+The controller runs on the plant clock's grid: step k advances the plant to
+``t0 + (k+1) * interval``, not "interval after the last ``t``" (a field plant ends an
+``advance`` at its first sample at or past the target, so chained intervals would stretch).
+An in-process plant is paced by the gateway on its clock (``speed``); a field plant
+(``plant_paced``: the Modbus client of a barn that keeps its own time) paces itself, and a
+slot its clock has passed before the step could run counts as missed. A plant that reports
+health events (``drain_events()``: a lost link, a sensor fault, a barn alarm) has them put
+into the outbox as ``FIELD_*`` events, at most ``field_events_per_hour`` of them an hour
+(the rest are counted in one ``FIELD_EVENTS_SUPPRESSED`` event at the hour's close).
+
+A local HMI server (``hmi``: the OPC UA server of ``edge/opcua.py``) is given a
+:class:`GatewayView` after each step and may bring the same messages as the cloud
+(override plans, hard-sync requests), handled by the same guarded code.
+
 Control continuity is measured, not assumed: every scheduled step is logged with whether
 it ran within its slot on the clock, so a gateway that stalls on its link shows it.
 Stopping or killing the process loses nothing that was committed to the outbox.
@@ -38,6 +52,7 @@ import math
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -93,6 +108,8 @@ class GatewayConfig(BaseModel):
     retry_max_s: float = Field(300.0, gt=0, description="Longest wall wait between re-sends. [s]")
     service_s: float = Field(0.05, gt=0, description="Wall time between link services while waiting. [s]")
     drain_s: float = Field(10.0, ge=0, description="Wall time to empty the outbox after the run. [s]")
+    field_events_per_hour: int = Field(120, ge=0, description="Plant health events put into the outbox per hour.")
+    hmi_period_s: float = Field(0.5, ge=0, description="Wall time between two views given to the HMI. [s]")
 
 
 @dataclass
@@ -109,7 +126,63 @@ class GatewayStats:
     overrides_accepted: int = 0
     overrides_rejected: int = 0
     snapshots: int = 0
+    field_events: int = 0  # plant health events put into the outbox
+    field_events_suppressed: int = 0  # over the hourly cap: counted, not sent one by one
+    steps_missed: int = 0  # slots a self-paced plant's clock passed before the step could run
     reasons: list[str] = field(default_factory=list)
+
+
+#: plant health event kinds (``flocktwin.field.modbus.HealthEvent.kind``) and their
+#: outbox priority: the link and the barn's own alarms always go at once (0-1)
+FIELD_PRIORITY = {
+    "comm_lost": 1,
+    "comm_restored": 1,
+    "barn_mode": 1,
+    "alarm": 1,
+    "alarm_cleared": 2,
+    "sensor_fault": 2,
+    "sensor_restored": 3,
+    "stale": 2,
+    "modbus_exception": 3,
+    "clock_behind": 3,
+}
+
+
+@dataclass(frozen=True)
+class GatewayView:
+    """What a local HMI sees of the gateway after a step (plain values, safe to hand to
+    another thread)."""
+
+    farm: str
+    t_s: float  # plant time [s]
+    time: float  # the same instant, seconds since the epoch [s]
+    age_days: float  # flock age [d]
+    values: dict[str, float]  # latest measurement of each signal (NaN: none) [signal units]
+    quality: dict[str, str]  # good, no_data, out_of_range, comm, stale (from the plant), or missing
+    commands: dict[str, float]  # last command of each input, after an override [input units]
+    twin: dict[str, float]  # the edge twin's state; empty without a twin [state units]
+    controller: str
+    interval_s: float  # control interval [s]
+    control_steps: int
+    control_steps_failed: int
+    continuity_pct: float  # [%]
+    override: dict[str, float]  # the active override's values; empty when none
+    override_until_s: float  # plant time its hold ends; NaN when none [s]
+    outbox_records: int
+    history_up: bool  # the cloud link takes history now
+    field_events: int
+
+
+class Hmi(Protocol):
+    """A local operator interface beside the cloud link (the OPC UA server)."""
+
+    def publish(self, view: GatewayView) -> None:
+        """The gateway's state after a step; must not block."""
+        ...
+
+    def poll(self) -> list[object]:
+        """Messages from operators (``SetpointPlan``, ``HardSyncRequest``) since the last call."""
+        ...
 
 
 class StepLog:
@@ -172,7 +245,8 @@ class EdgeGateway:
     owned by the caller; transport: started by ``start`` and closed by ``close``; clock:
     every time the gateway reads or waits on; design: the house's blueprint.
     ``on_samples`` sees every block of samples (studies); ``bdseq`` defaults to a file
-    beside the outbox.
+    beside the outbox. ``plant_paced``: the plant keeps its own time (a barn over Modbus),
+    so the gateway waits on it rather than on ``clock``; ``hmi``: a local operator server.
     """
 
     def __init__(
@@ -188,11 +262,14 @@ class EdgeGateway:
         weather: WeatherService | None = None,
         on_samples: Callable[[Measurements], None] | None = None,
         bdseq: BdSeqStore | None = None,
+        plant_paced: bool = False,
+        hmi: Hmi | None = None,
     ) -> None:
         self.plant, self.ctl, self.outbox, self.transport, self.clock = plant, controller, outbox, transport, clock
         self.farm, self.design, self.weather = farm, design, weather
         self.cfg = config or GatewayConfig()
         self.on_samples = on_samples
+        self.plant_paced, self.hmi = plant_paced, hmi
         self.interval = float(getattr(controller, "control_interval_s", 60.0))
         self.names = [s.name for s in plant.spec.measurements if s.name not in NOT_SENT]
         self._idx = np.array([i for i, s in enumerate(plant.spec.measurements) if s.name not in NOT_SENT])
@@ -220,6 +297,10 @@ class EdgeGateway:
         self._hour_t0 = 0.0
         self._wall0 = self._last_flush = 0.0
         self._tokens = 0.0  # history publishes the bucket allows now
+        self._cmd: dict[str, float] = {}  # last command of each input
+        self._field_hour = 0  # field events put into the outbox this hour
+        self._field_suppressed: dict[str, int] = {}
+        self._hmi_next = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -250,14 +331,31 @@ class EdgeGateway:
             self.start()
         slot = self.interval / speed
         base = self.clock.monotonic()
-        for k in range(n):
-            self._wait_until(base + k * slot)
+        t0 = self.plant.t
+        t_end = t0 + n * self.interval
+        k = 0  # the slot [t0 + k interval, t0 + (k+1) interval) of plant time due next
+        while k < n and self.plant.t < t_end - 1e-6:
+            if self.plant_paced:
+                self.service()
+                # slots the plant's own clock passed while the last step ran were missed
+                passed = min(math.floor((self.plant.t - t0) / self.interval + 1e-9), n - 1)
+                while k < passed:
+                    self.steps.add(self.clock.now(), False)
+                    self.stats.steps_missed += 1
+                    k += 1
+            else:
+                self._wait_until(base + k * slot)
             t_start, now = self.clock.monotonic(), self.clock.now()
-            ok = self.control_step()
-            self.steps.add(now, ok and t_start < base + (k + 1) * slot)
-        self._wait_until(base + n * slot)
+            ok = self.control_step(min(t0 + (k + 1) * self.interval, t_end) - self.plant.t)
+            in_slot = self.plant_paced or t_start < base + (k + 1) * slot
+            self.steps.add(now, ok and in_slot)
+            k += 1
+        if not self.plant_paced:
+            self._wait_until(base + n * slot)
         if self._ts:
             self.close_hour()
+        if self.hmi is not None:
+            self.hmi.publish(self.view())
         self.drain(self.cfg.drain_s)
         return self.stats
 
@@ -310,17 +408,24 @@ class EdgeGateway:
             self.clock.sleep(min(self.cfg.service_s, target - now))
 
     def service(self) -> None:
-        """Everything the link brought, then the history flush."""
+        """Everything the link and the HMI brought, then the history flush."""
         for msg in self.transport.poll():
             self.on_message(msg)
+        if self.hmi is not None:
+            for msg in self.hmi.poll():
+                self.on_message(msg)
         self.flush()
 
-    def control_step(self) -> bool:
+    def control_step(self, dt: float | None = None) -> bool:
         """One control interval: the controller's command (names it leaves out, and every
         name when it fails, keep their last command), a cloud override on top, the plant
-        advanced; the samples go to the hour's records and the live data. Returns whether
-        the controller gave a valid command."""
+        advanced by ``dt`` (default: the controller's interval); the samples go to the
+        hour's records and the live data, the plant's health events to the outbox. Returns
+        whether the controller gave a valid command. [s]"""
         assert self._y is not None, "start() first"
+        if dt is None or abs(dt - self.interval) < 1e-6:
+            dt = self.interval
+        dt = max(dt, 1e-3)
         t = self.plant.t
         try:
             u = dict(self.ctl.step(t, self._y.latest()))  # type: ignore[attr-defined]
@@ -339,11 +444,16 @@ class EdgeGateway:
                     exc,
                 )
         u.update(self._override_values(t))
-        self._take(self.plant.advance(u, self.interval))
+        self._cmd.update(u)
+        self._take(self.plant.advance(u, dt))
+        self._field_events()
         self.stats.control_steps += int(ok)
         self._publish_live()
         if self.plant.t - self._hour_t0 >= 3600.0 - 1e-6:
             self.close_hour()
+        if self.hmi is not None and self.clock.monotonic() >= self._hmi_next:
+            self._hmi_next = self.clock.monotonic() + self.cfg.hmi_period_s
+            self.hmi.publish(self.view())
         return ok
 
     def _override_values(self, t: float) -> dict[str, float]:
@@ -372,6 +482,69 @@ class EdgeGateway:
         self._ts.append(y.t)
         self.live.add(y.t, v)
 
+    def _field_events(self) -> None:
+        """The plant's health events since the last step become ``FIELD_*`` events."""
+        drain = getattr(self.plant, "drain_events", None)
+        if drain is None:
+            return
+        for ev in drain():
+            kind = str(ev.kind)
+            if self._field_hour >= self.cfg.field_events_per_hour:
+                self._field_suppressed[kind] = self._field_suppressed.get(kind, 0) + 1
+                self.stats.field_events_suppressed += 1
+                continue
+            self._field_hour += 1
+            self.stats.field_events += 1
+            te = self.epoch + float(ev.t_s)
+            prio = FIELD_PRIORITY.get(kind, 3)
+            detail = {"kind": kind, "name": str(ev.name), "detail": str(ev.detail), "t_plant_s": float(ev.t_s)}
+            code = f"FIELD_{kind.upper()}"[:64]
+            self._put(
+                "events",
+                prio,
+                Kind.EVENT,
+                lambda s, c=code, p=prio, d=detail, te=te: Event(
+                    farm=self.farm, stream="events", seq=s, t=te, priority=p, code=c, detail=d
+                ),
+            )
+            log.info("edge %s: field %s %s %s", self.farm, kind, ev.name, ev.detail)
+
+    def view(self) -> GatewayView:
+        """The gateway's state now (see :class:`GatewayView`)."""
+        latest = self._y.latest() if self._y is not None and self._y.values.shape[0] else {}
+        quality_fn = getattr(self.plant, "quality", None)
+        quality = dict(quality_fn()) if quality_fn is not None else {}
+        for k, v in latest.items():
+            quality.setdefault(k, "good" if math.isfinite(v) else "no_data")
+        commands = getattr(self.plant, "commands", None)
+        cmds = dict(commands) if isinstance(commands, dict) else dict(self._cmd)
+        twin: dict[str, float] = {}
+        snap = getattr(self.ctl, "twin_snapshot", None)
+        if snap is not None and getattr(self.ctl, "ekf", None) is not None:
+            twin = {n: float(x) for n, x in zip(STATE_NAMES, snap(), strict=False)}
+        o = self._override
+        t = self.plant.t
+        return GatewayView(
+            farm=self.farm,
+            t_s=t,
+            time=self.epoch + t,
+            age_days=t / 86400.0,
+            values=latest,
+            quality=quality,
+            commands=cmds,
+            twin=twin,
+            controller=type(self.ctl).__name__,
+            interval_s=self.interval,
+            control_steps=self.stats.control_steps,
+            control_steps_failed=self.stats.control_steps_failed,
+            continuity_pct=float(self.steps.continuity()["pct"]) if len(self.steps.t) else math.nan,
+            override=o.values_at(t) if o is not None and t < o.t_end else {},
+            override_until_s=o.t_end if o is not None and t < o.t_end else math.nan,
+            outbox_records=self.outbox.count(),
+            history_up=bool(self.transport.history_up()),
+            field_events=self.stats.field_events,
+        )
+
     # ------------------------------------------------------------------ records
     def _put(self, stream: str, priority: int, kind: Kind, build: Callable[[int], object]) -> None:
         self.outbox.put(stream, priority, int(kind), self.clock.now(), lambda s: encode(build(s)))  # type: ignore[arg-type]
@@ -390,6 +563,11 @@ class EdgeGateway:
             self._put(stream, prio, kind, build)
         if getattr(self.ctl, "ekf", None) is not None and span >= 3600.0 - self.interval:
             self._twin_record(float(t[-1]), full)
+        if self._field_suppressed:
+            sup = dict(self._field_suppressed)
+            self._event("FIELD_EVENTS_SUPPRESSED", 2, {"counts": sup, "cap_per_hour": self.cfg.field_events_per_hour})
+            self._field_suppressed = {}
+        self._field_hour = 0
         self.stats.hours += span / 3600.0
         log.info("edge %s: %.2f h, %d records so far", self.farm, self.stats.hours, self.stats.records)
         self._hour_t0 = self.plant.t
