@@ -1,27 +1,75 @@
-"""The cloud process (``flocktwin cloud``)."""
+"""The cloud process (``flocktwin cloud``): the ingester and the HTTP application."""
 
 from __future__ import annotations
 
+import secrets
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from flocktwin.cli._app import (
-    _config,
-    _hostport,
-    _stop_on_sigterm,
-    app,
-    console,
-)
+from flocktwin.cli._app import _config, _stop_on_sigterm, app, console
+
+DEFAULT_LISTEN = "127.0.0.1:8080"
+
+
+def admin_password(given: str | None) -> tuple[str, bool]:
+    """The admin password: the one given, or a new random one (True: generated)."""
+    if given:
+        return given, False
+    return secrets.token_urlsafe(12), True
+
+
+def start_service(settings, admin_pw: str | None, listen_given: bool, default_design=None):  # type: ignore[no-untyped-def]
+    """A started ``CloudService`` (store checked and migrated, HTTP listening, ingester
+    connecting), or exit 2 with one line. Without ``listen_given`` a taken default port
+    falls back to a free one (the line printed names it)."""
+    from flocktwin.cloud.service import CloudService, ServiceError
+
+    svc = CloudService(settings, default_design=default_design)
+    try:
+        svc.open()
+        pw, generated = admin_password(admin_pw)
+        created = svc.ensure_admin(pw, reset=admin_pw is not None)
+        try:
+            svc.start()
+        except ServiceError as exc:
+            if listen_given or "is taken" not in str(exc):
+                raise
+            host, _ = settings.listen_hostport
+            svc.settings = settings.model_copy(update={"listen": f"{host}:0"})
+            svc.start()
+    except (ServiceError, ValueError) as exc:
+        svc.stop()
+        console.print(f"[red]error:[/red] {exc}", soft_wrap=True)
+        raise typer.Exit(2) from exc
+    console.print(
+        f"cloud: dashboard at {svc.url}/ , API at {svc.url}/api/v1 (OpenAPI at {svc.url}/docs)", soft_wrap=True
+    )
+    if created and generated:
+        console.print(f"cloud: created user 'admin' with the generated password: {pw}", soft_wrap=True, highlight=False)
+    return svc
 
 
 @app.command()
 def cloud(
     broker: Annotated[str, typer.Option(help="MQTT broker HOST:PORT.")] = "127.0.0.1:1883",
     store: Annotated[str, typer.Option(help="SQLite path or postgresql://… URL.")] = "flocktwin-cloud.db",
+    listen: Annotated[
+        str | None, typer.Option(help=f"HTTP HOST:PORT of the API and dashboard [default: {DEFAULT_LISTEN}].")
+    ] = None,
     duration: Annotated[float, typer.Option(help="Seconds to run (0 = until interrupted).")] = 0.0,
     username: Annotated[str | None, typer.Option(help="Broker username (the ACL's 'cloud').")] = None,
     password: Annotated[str | None, typer.Option(help="Broker password.", envvar="FLOCKTWIN_MQTT_PASSWORD")] = None,
+    admin_password_opt: Annotated[
+        str | None,
+        typer.Option(
+            "--admin-password",
+            help="Password of the user 'admin' (created, or reset to it); without it a new store gets a generated"
+            " one, printed once.",
+            envvar="FLOCKTWIN_ADMIN_PASSWORD",
+        ),
+    ] = None,
     embedded_broker: Annotated[bool, typer.Option(help="Start an in-process MQTT broker (amqtt) at --broker.")] = False,
     design: Annotated[str, typer.Option(help="Preset of the farms' house design (the cloud twin's blueprint).")] = (
         "default"
@@ -30,27 +78,40 @@ def cloud(
         str | None,
         typer.Option(help="MQTT client id, kept with a persistent session; default: unique per process."),
     ] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML settings file ([cloud] table; unknown keys are errors).")
+    ] = None,
 ) -> None:
-    """The cloud ingester: stores every farm's records exactly once, acknowledges them, and
-    keeps a soft-synced cloud twin per farm from the hourly snapshots and statistics.
+    """The cloud service: stores every farm's records exactly once and acknowledges them,
+    keeps a soft-synced cloud twin per farm, raises the alerts, and serves the API
+    (/api/v1, OpenAPI at /docs) and the dashboard over HTTP.
 
     Exit codes:
     0 a clean run;
     1 the store failed during the run, or no broker was reached;
-    2 a store that cannot be opened, or a taken --embedded-broker port."""
+    2 a store that cannot be opened, bad settings, a taken --listen or --embedded-broker port."""
     import time
 
-    from flocktwin.cloud.store import CloudStore, StoreError, check_store
-    from flocktwin.cloud.twin_sync import CloudTwinSync
-    from flocktwin.edge.mqtt import CloudMqtt
+    from flocktwin.cloud.settings import SettingsError, load_settings
 
-    host, port = _hostport(broker)
     try:
-        check_store(store)
-    except StoreError as exc:
+        settings = load_settings(
+            config,
+            {
+                "store": store,
+                "broker": broker,
+                "listen": listen if listen is not None else (None if config else DEFAULT_LISTEN),
+                "mqtt_username": username,
+                "mqtt_password": password,
+                "client_id": client_id,
+                "design": design,
+            },
+        )
+    except SettingsError as exc:
         console.print(f"[red]error:[/red] {exc}", soft_wrap=True)
         raise typer.Exit(2) from exc
-    sync = CloudTwinSync(_config(design, None, {}).design_view())
+    house_design = _config(settings.design, None, {}).design_view()
+    host, port = settings.broker_hostport  # type: ignore[misc]
     emb = None
     if embedded_broker:
         from flocktwin.cloud.broker import EmbeddedBroker, PortInUseError
@@ -64,15 +125,12 @@ def cloud(
                 soft_wrap=True,
             )
             raise typer.Exit(2) from exc
-    c = CloudMqtt(
-        lambda: CloudStore(store),
-        host=host,
-        port=port,
-        username=username,
-        password=password,
-        client_id=client_id,
-        on_record=sync.on_message,
-    )
+    try:
+        svc = start_service(settings, admin_password_opt, listen is not None, house_design)
+    except typer.Exit:
+        if emb is not None:
+            emb.kill()
+        raise
     _stop_on_sigterm()
     t0 = time.monotonic()
     try:
@@ -81,17 +139,17 @@ def cloud(
     except KeyboardInterrupt:
         pass
     finally:
-        c.close()
+        svc.stop()
         if emb is not None:
             emb.kill()
+    c = svc.mqtt
     console.print(
         f"cloud: {c.ingested} records stored, {c.rejected} payloads rejected, {c.store_failures} store failures",
         soft_wrap=True,
     )
-    for farm in sorted(sync.farms):
-        se = sync.summary(farm)
+    for farm in sorted(svc.synced_farms()):
+        se, me = svc.sync_summary(farm)
         if se:
-            me = sync.summary(farm, which="model")
             console.print(
                 f"soft-sync error {farm} (cloud twin 1 h open loop vs the next edge estimate): "
                 + ", ".join(f"{k} {v['mean_pct']:.1f} % (n={v['n']})" for k, v in me.items()),

@@ -90,37 +90,30 @@ class CloudStore:
 
     def ingest(self, msg: Envelope) -> bool:
         """Store a record; True if it was new, False for a duplicate (nothing changed)."""
-        kind = int(KIND_OF[type(msg)])
-        body = json.dumps(msg.model_dump(mode="json"), separators=(",", ":"))
+        return self.ingest_many([msg])[0]
+
+    def ingest_many(self, msgs: list[Envelope]) -> list[bool]:
+        """Store records in one transaction (all or none); per record, True if it was new.
+        The watermarks of the streams touched move in the same transaction."""
         cur = self.conn.cursor()
         if not self.pg:
             cur.execute("BEGIN IMMEDIATE")
         try:
-            cur.execute(
-                self._q("INSERT INTO {p}records VALUES (?,?,?,?,?,?) ON CONFLICT DO NOTHING"),
-                (msg.farm, msg.stream, msg.seq, kind, msg.t, body),
-            )
-            new = cur.rowcount == 1
-            if new:
-                row = cur.execute(
-                    self._q("SELECT wm FROM {p}watermarks WHERE farm=? AND stream=?"), (msg.farm, msg.stream)
-                ).fetchone()
-                wm = -1 if row is None else int(row[0])
-                while (
-                    cur.execute(
-                        self._q("SELECT 1 FROM {p}records WHERE farm=? AND stream=? AND seq=?"),
-                        (msg.farm, msg.stream, wm + 1),
-                    ).fetchone()
-                    is not None
-                ):
-                    wm += 1
+            out = []
+            touched: set[tuple[str, str]] = set()
+            for msg in msgs:
+                kind = int(KIND_OF[type(msg)])
+                body = json.dumps(msg.model_dump(mode="json"), separators=(",", ":"))
                 cur.execute(
-                    self._q(
-                        "INSERT INTO {p}watermarks VALUES (?,?,?) ON CONFLICT (farm, stream) "
-                        "DO UPDATE SET wm=excluded.wm"
-                    ),
-                    (msg.farm, msg.stream, wm),
+                    self._q("INSERT INTO {p}records VALUES (?,?,?,?,?,?) ON CONFLICT DO NOTHING"),
+                    (msg.farm, msg.stream, msg.seq, kind, msg.t, body),
                 )
+                new = cur.rowcount == 1
+                out.append(new)
+                if new:
+                    touched.add((msg.farm, msg.stream))
+            for farm, stream in sorted(touched):
+                self._advance(cur, farm, stream)
             if self.pg:
                 self.conn.commit()
             else:
@@ -128,7 +121,22 @@ class CloudStore:
         except BaseException:
             self.conn.rollback() if self.pg else cur.execute("ROLLBACK")
             raise
-        return new
+        return out
+
+    def _advance(self, cur: Any, farm: str, stream: str) -> None:
+        row = cur.execute(self._q("SELECT wm FROM {p}watermarks WHERE farm=? AND stream=?"), (farm, stream)).fetchone()
+        wm = -1 if row is None else int(row[0])
+        while (
+            cur.execute(
+                self._q("SELECT 1 FROM {p}records WHERE farm=? AND stream=? AND seq=?"), (farm, stream, wm + 1)
+            ).fetchone()
+            is not None
+        ):
+            wm += 1
+        cur.execute(
+            self._q("INSERT INTO {p}watermarks VALUES (?,?,?) ON CONFLICT (farm, stream) DO UPDATE SET wm=excluded.wm"),
+            (farm, stream, wm),
+        )
 
     def ack_for(self, farm: str, max_sack: int = 256) -> Ack:
         """The acknowledgement for a farm: watermarks and stored seqs above them."""
