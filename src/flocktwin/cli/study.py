@@ -198,9 +198,19 @@ def study(
             help="Phase 3: 'drawn' (the hidden as-built house), 'exact' (built to the blueprint) or 'both'.",
         ),
     ] = "both",
+    pareto: Annotated[
+        bool,
+        typer.Option(
+            help="The welfare-energy front instead: the MPC's NH3 limit over 12-25 ppm against curve_aq's"
+            " NH3 threshold grid, winter, --seeds seeds (default 3 here); writes pareto.json and pareto.png."
+        ),
+    ] = False,
 ) -> None:
     """The reference design's study: by default phase 3, the 42-day closed loop of the RBC,
     the curve controller and the MPC in winter and summer, side by side with Table II."""
+    if pareto:
+        _study_pareto(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else min(seeds, 3), quick)
+        return
     if phase == 1:
         shadow(
             out=out,
@@ -263,6 +273,21 @@ def study(
     console.print("reference design goal: sync error < 5 %")
     console.print("reference design: 5,400 -> 180 MB/day; our goal <= 18 MB/day for telemetry and events")
     console.print(f"wrote {out / 'bandwidth.json'}")
+
+
+def _study_pareto(out: Path, preset: str, days: float, n_seeds: int, quick: bool) -> None:
+    from flocktwin.study.pareto import run_pareto, summary_lines
+
+    cfg = _config(preset, None, {})
+    kw: dict[str, Any] = {"seeds": tuple(range(1, n_seeds + 1)), "days": days}
+    if quick:
+        kw.update(mpc_limits=(14.0, 20.0), aq_thresholds=(11.0, 17.0))
+    with _progress() as prog:
+        task = prog.add_task("pareto front", total=1.0)
+        res, paths = run_pareto(cfg, out, progress=lambda f: prog.update(task, completed=f), **kw)
+    for line in summary_lines(res):
+        console.print(line, highlight=False, soft_wrap=True)
+    console.print(f"wrote {paths['json']} and {paths['plot']}")
 
 
 def _study_phase3(

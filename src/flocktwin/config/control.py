@@ -62,6 +62,13 @@ class MpcConfig(_Strict):
         " temperature. 0.7 K: see docs/mpc.md for the measured alternative (1.2 K). [K]",
     )
     backoff_nh3_ppm: float = Field(4.0, ge=0, le=15, description="NH3 limit tightening. [ppm]")
+    nh3_limit_ppm: float | None = Field(
+        None,
+        ge=2,
+        le=100,
+        description="The MPC's own NH3 limit before the back-off, in place of the welfare policy's (the Pareto"
+        " sweep; scoring keeps the welfare limit). None: the welfare policy's limit. [ppm]",
+    )
     backoff_co2_ppm: float = Field(200.0, ge=0, le=2000, description="CO2 limit tightening. [ppm]")
     backoff_rh_pct: float = Field(5.0, ge=0, le=30, description="RH limit tightening. [%]")
     max_rate_per_step: tuple[float, float, float, float] = Field(

@@ -196,9 +196,10 @@ class MpcPolicy:
             N, m, wf = self.N, self.config.mpc, self.welfare
             ev = self.p[T.P_VENT_EFF]
             q = np.array([ev * self.p[T.P_QSW], ev * self.p[T.P_QTU]])
+            nh3_limit = wf.nh3_max_ppm if m.nh3_limit_ppm is None else m.nh3_limit_ppm
             c = {
                 "u_lo": np.tile(self.u_lo, (N, 1)),
-                "nh3_max": np.full(N, wf.nh3_max_ppm - m.backoff_nh3_ppm),
+                "nh3_max": np.full(N, nh3_limit - m.backoff_nh3_ppm),
                 "co2_max": np.full(N, wf.co2_max_ppm - m.backoff_co2_ppm),
                 "rh_max": np.full(N, wf.rh_max_pct - m.backoff_rh_pct),
                 "rate": np.asarray(m.max_rate_per_step, dtype=float),
