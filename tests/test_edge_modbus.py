@@ -20,11 +20,13 @@ then reads. The barn runs at 600x so that a quarter of an hour of barn time take
 
 from __future__ import annotations
 
+import asyncio
 import math
 import re
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 from typer.testing import CliRunner
@@ -84,30 +86,38 @@ class Watcher:
         return self.samples
 
 
-def _edge(port: int, tmp_path, *args: str, hours: float) -> tuple[subprocess.CompletedProcess, list[dict]]:
+def _edge(
+    port: int, tmp_path, *args: str, hours: float, during: Callable[[], object] | None = None
+) -> tuple[subprocess.CompletedProcess, list[dict], object]:
+    """Run the edge process against the barn while the watcher reads the barn; ``during``
+    is called once the edge printed its OPC UA line (with ``--opcua``), while it runs."""
     w = Watcher(port)
+    cmd = cli(
+        "edge",
+        "--plant",
+        f"modbus://127.0.0.1:{port}",
+        "--hours",
+        f"{hours:g}",
+        "--broker",
+        f"127.0.0.1:{free_port()}",  # no broker: the records stay in the outbox
+        "--outbox",
+        str(tmp_path / "ob.db"),
+        *args,
+    )
+    got = None
     try:
-        r = subprocess.run(
-            cli(
-                "edge",
-                "--plant",
-                f"modbus://127.0.0.1:{port}",
-                "--hours",
-                f"{hours:g}",
-                "--broker",
-                f"127.0.0.1:{free_port()}",  # no broker: the records stay in the outbox
-                "--outbox",
-                str(tmp_path / "ob.db"),
-                *args,
-            ),
-            capture_output=True,
-            text=True,
-            env=env(),
-            timeout=120,
-        )
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+        lines: list[str] = []
+        if during is not None:
+            for line in proc.stdout:  # type: ignore[union-attr]
+                lines.append(line)
+                if "OPC UA on" in line:
+                    got = during()
+                    break
+        out, err = proc.communicate(timeout=120)
     finally:
         samples = w.stop()
-    return r, samples
+    return subprocess.CompletedProcess(cmd, proc.returncode, "".join(lines) + out, err), samples, got
 
 
 def _summary(out: str) -> dict[str, float]:
@@ -130,7 +140,7 @@ def _records(path) -> list:
 
 
 def test_edge_curve_controller_drives_the_barn_over_modbus(barn, tmp_path):
-    r, samples = _edge(barn.port, tmp_path, "--controller", "curve", hours=0.25)
+    r, samples, _ = _edge(barn.port, tmp_path, "--controller", "curve", hours=0.25)
     out = r.stdout + r.stderr
     assert r.returncode == 1, out  # 1: no broker, the records stay in the outbox (docs/edge-cloud.md)
     assert "records stay in the outbox" in out and "Traceback" not in out, out
@@ -178,14 +188,25 @@ def test_edge_curve_controller_drives_the_barn_over_modbus(barn, tmp_path):
 
 def test_edge_never_commands_outside_the_equipment_limits(barn, tmp_path):
     """A controller asking for 10,000 kW, 150 % fans and -3 % pads: the barn receives
-    436 kW, 100 % and 0 %, and applies them."""
-    r, samples = _edge(barn.port, tmp_path, "--controller", "test_edge_support:OverLimitController", hours=0.1)
+    436 kW, 100 % and 0 %, and applies them; the edge's OPC UA server (``--opcua``) shows
+    those commands, read by asyncua's client while the edge runs."""
+    url = f"opc.tcp://127.0.0.1:{free_port()}"
+    r, samples, opc = _edge(
+        barn.port,
+        tmp_path,
+        "--controller",
+        "test_edge_support:OverLimitController",
+        "--opcua",
+        url,
+        hours=0.2,
+        during=lambda: asyncio.run(_opcua_commands(url)),
+    )
     out = r.stdout + r.stderr
     assert r.returncode == 1 and "Traceback" not in out, out
     s = _summary(out)
     # three of the five inputs are out of range at every step (the first advance carries
     # no command)
-    assert s["clipped"] == 3 * s["steps"] and s["steps"] >= 30, out
+    assert s["clipped"] == 3 * s["steps"] and s["steps"] >= 60, out
     remote = [x for x in samples if x["mode"] == 1.0]
     assert remote, f"no watcher sample in remote mode of {len(samples)}"
     for x in remote[-5:]:  # constant commands: settled once the barn has applied one
@@ -193,6 +214,34 @@ def test_edge_never_commands_outside_the_equipment_limits(barn, tmp_path):
             # 0.1-% registers; the heater is a float32 (436 is exact in float32)
             assert x[f"hold_{n}"] == pytest.approx(v, abs=1e-6), (n, x[f"hold_{n}"])
             assert x[f"out_{n}"] == pytest.approx(v, abs=1e-6), (n, x[f"out_{n}"])
+    commands, heater_range, steps = opc  # type: ignore[misc]
+    assert steps > 0, "the OPC UA server never saw a control step"
+    assert commands == pytest.approx(CLIPPED, abs=1e-9)  # what the edge sent, after clipping
+    assert heater_range == (0.0, 436.0)  # EURange: the blueprint's limits
+
+
+async def _opcua_commands(url: str) -> tuple[dict[str, float], tuple[float, float], int]:
+    """The commands the edge's OPC UA server shows once a step has run (within 20 s)."""
+    from asyncua import Client
+
+    t_end = time.monotonic() + 20.0
+    while True:  # the server listens a moment after the line is printed
+        try:
+            async with Client(url, timeout=5) as c:
+                idx = await c.get_namespace_index("urn:flocktwin:edge")
+                house = await c.nodes.objects.get_child(f"{idx}:House")
+                steps_node = await house.get_child([f"{idx}:Controller", f"{idx}:ControlSteps"])
+                while await steps_node.read_value() < 2 and time.monotonic() < t_end:
+                    await asyncio.sleep(0.05)
+                cmds = {}
+                for n in CLIPPED:
+                    cmds[n] = await (await house.get_child([f"{idx}:Actuators", f"{idx}:{n}"])).read_value()
+                rng = await (await house.get_child([f"{idx}:Actuators", f"{idx}:heater", "0:EURange"])).read_value()
+                return cmds, (rng.Low, rng.High), int(await steps_node.read_value())
+        except (OSError, TimeoutError):
+            if time.monotonic() > t_end:
+                raise
+            await asyncio.sleep(0.1)
 
 
 @pytest.mark.parametrize(

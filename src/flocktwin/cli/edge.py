@@ -150,6 +150,13 @@ def edge(
         str | None,
         typer.Option(help="Serve the house to a local HMI/SCADA over OPC UA at opc.tcp://HOST:PORT (docs/field.md)."),
     ] = None,
+    opcua_overrides: Annotated[
+        bool,
+        typer.Option(
+            help="Offer the OPC UA method RequestOverride (checked like cloud overrides; the server has no"
+            " security yet, so only on a trusted network)."
+        ),
+    ] = False,
     username: Annotated[
         str | None, typer.Option(help="Broker username; defaults to the farm id and must equal it.")
     ] = None,
@@ -191,7 +198,7 @@ def edge(
     if hours * 3600.0 < interval:
         raise _fail(f"--hours {hours:g} is shorter than one control step of {controller!r} ({interval:g} s)")
     cfg = _config(preset, config, {})
-    opc_cfg = _opcua_config(opcua) if opcua is not None else None
+    opc_cfg = _opcua_config(opcua, opcua_overrides) if opcua is not None else None
     if field is None:
         from flocktwin.testbed.house import make_house
 
@@ -268,7 +275,7 @@ def _close(plant: Any) -> None:
         close()
 
 
-def _opcua_config(endpoint: str) -> Any:
+def _opcua_config(endpoint: str, overrides: bool) -> Any:
     """The OPC UA server's settings for ``--opcua``, or a one-line exit."""
     try:
         from flocktwin.edge.opcua import OpcUaConfig
@@ -277,7 +284,7 @@ def _opcua_config(endpoint: str) -> Any:
     from pydantic import ValidationError
 
     try:
-        return OpcUaConfig(endpoint=endpoint)
+        return OpcUaConfig(endpoint=endpoint, allow_overrides=overrides)
     except ValidationError as exc:
         bad = "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
         raise _fail(f"--opcua {endpoint!r}: {bad}") from exc
