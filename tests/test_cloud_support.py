@@ -129,6 +129,11 @@ def day_records(farm: str, hours: int = 24, age0_d: float = 21.0, twin: bool = T
     """The records an edge sends over a simulated day, in sending order (wire-decoded);
     made once per process (the records are immutable)."""
     t, v = traces(hours)
+    return records_from(farm, t, v, age0_d, twin)
+
+
+def records_from(farm: str, t: np.ndarray, v: np.ndarray, age0_d: float = 21.0, twin: bool = False) -> tuple:
+    """The records of 1-Hz traces ``v`` (columns NAMES) at plant times ``t`` (whole hours)."""
     state: dict = {}
     seqs: dict[str, int] = {}
     out = []
@@ -137,19 +142,14 @@ def day_records(farm: str, hours: int = 24, age0_d: float = 21.0, twin: bool = T
         seqs[stream] = seqs.get(stream, -1) + 1
         return seqs[stream]
 
-    for k in range(hours):
+    for k in range(len(t) // 3600):
         sl = slice(k * 3600, (k + 1) * 3600)
         for stream, _prio, _kind, build in hour_records(farm, NAMES, t[sl], v[sl], DAY0, state):
             out.append(decode(encode(build(seq(stream)))))
         if twin:
             th = DAY0 + t[sl][-1]
-            snap = Snapshot(
-                farm=farm,
-                stream="twin",
-                seq=seq("twin"),
-                t=th,
-                state=twin_state(v[sl], age0_d + th / 86400 - DAY0 / 86400),
-            )
+            age = age0_d + (th - DAY0) / 86400.0
+            snap = Snapshot(farm=farm, stream="twin", seq=seq("twin"), t=th, state=twin_state(v[sl], age))
             out.append(decode(encode(snap)))
     return tuple(out)
 

@@ -111,7 +111,7 @@ def last_record_t(conn: Connection, farm: str) -> float | None:
 
 
 # ----------------------------------------------------------------------------- current state
-def _datasheet_range(design: HouseDesign, name: str) -> tuple[float, float] | None:
+def datasheet_range(design: HouseDesign, name: str) -> tuple[float, float] | None:
     s = design.sensors
     for prefix, ds in (("temp_", s.temperature), ("rh_", s.humidity), ("co2_", s.co2), ("nh3_", s.nh3)):
         if name.startswith(prefix) and name != "rh_out":
@@ -132,7 +132,7 @@ def sensor_quality(
     hour's samples), ``good``."""
     if value is None:
         return "bad", "no valid sample in the last minute"
-    rng = _datasheet_range(design, name)
+    rng = datasheet_range(design, name)
     if rng is not None and not rng[0] <= value <= rng[1]:
         return "bad", f"outside the sensor's range {rng[0]:g}..{rng[1]:g}"
     if not link_up:

@@ -29,8 +29,9 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from flocktwin.clock import SystemClock
-from flocktwin.cloud import alerts, db, farms, plans
+from flocktwin.cloud import alerts, db, farms, plans, rules
 from flocktwin.cloud.auth import Passwords, Role, audit
+from flocktwin.cloud.escalation import Escalator, Mailer
 from flocktwin.cloud.settings import CloudSettings
 from flocktwin.cloud.store import CloudStore, StoreError, check_store
 from flocktwin.cloud.twin_sync import TWIN_STREAM, CloudTwinSync
@@ -76,6 +77,11 @@ class CloudService:
         self._contact_written: dict[str, float] = {}
         self._lock = threading.Lock()
         self._direct: CloudStore | None = None
+        self.escalator = Escalator(
+            Mailer(settings.smtp_host, settings.smtp_port, settings.smtp_sender), settings.public_url
+        )
+        self._ticker: threading.Thread | None = None
+        self._stopping = threading.Event()
         self.opened = False
         self.port: int | None = None
 
@@ -117,6 +123,10 @@ class CloudService:
             self.open()
         if http:
             self._start_http()
+        if self.settings.escalation_tick_s > 0:
+            self._stopping.clear()
+            self._ticker = threading.Thread(target=self._tick_loop, daemon=True, name="cloud-escalation")
+            self._ticker.start()
         if self.settings.broker is not None:
             from flocktwin.edge.mqtt import CloudMqtt
 
@@ -172,7 +182,26 @@ class CloudService:
         shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
         return f"http://{shown}:{self.port}"
 
+    def _tick_loop(self) -> None:
+        while not self._stopping.wait(self.settings.escalation_tick_s):
+            try:
+                self.tick()
+            except Exception:  # the loop must outlive one bad tick (a store hiccup)
+                log.exception("cloud: the escalation tick failed")
+
+    def tick(self) -> list[tuple[int, str]]:
+        """LINK_DOWN for farms silent too long, then escalation of unacknowledged alerts
+        (on the service's clock); the notifications sent."""
+        now = self.clock.now()
+        with self.tx() as conn:
+            rules.link_down(conn, now, 3600.0 * self.settings.link_alert_after_h)
+            return self.escalator.tick(conn, now)
+
     def stop(self) -> None:
+        self._stopping.set()
+        if self._ticker is not None:
+            self._ticker.join(5)
+            self._ticker = None
         if self.mqtt is not None:
             self.mqtt.close()
         if self._server is not None:
@@ -222,6 +251,7 @@ class CloudService:
         if now - self._contact_written.get(farm, -np.inf) >= CONTACT_WRITE_S or isinstance(msg, Event | HourlyStats):
             with self.tx() as conn:
                 farms.touch(conn, farm, now, msg.t)
+                rules.link_up(conn, farm, now)
             self._contact_written[farm] = now
         if isinstance(msg, HourlyStats) or (isinstance(msg, Snapshot) and msg.stream == TWIN_STREAM):
             sync = self._sync.get(farm)
@@ -233,6 +263,14 @@ class CloudService:
             with self.tx() as conn:
                 alerts.from_event(conn, farm, body)
                 plans.from_event(conn, farm, body)
+                rules.edge_sensor_event(conn, farm, body)
+        elif isinstance(msg, HourlyStats):
+            with self.tx() as conn:
+                rules.sensor_faults(conn, farm, self.design(farm), msg.model_dump(mode="json"))
+        elif isinstance(msg, Snapshot) and msg.stream == "snapshot":
+            # an hour's last record: its histories are in; the threshold rules run on them
+            with self.tx() as conn:
+                rules.evaluate_hour(conn, farm, self.design(farm), msg.t)
 
     # ------------------------------------------------------------------ helpers for the API
     @contextmanager

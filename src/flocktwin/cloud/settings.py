@@ -42,6 +42,18 @@ class CloudSettings(BaseModel):
     argon2_time_cost: int = Field(3, ge=1, le=10, description="argon2id passes (OWASP: >= 2).")
     argon2_memory_kib: int = Field(65536, ge=8192, le=1 << 21, description="argon2id memory. [KiB]")
     cookie_secure: bool = Field(False, description="Mark the dashboard's session cookie Secure (behind TLS).")
+    link_alert_after_h: float = Field(
+        6.0, gt=0, le=24 * 30, description="LINK_DOWN after this long without a record. [h]"
+    )
+    escalation_tick_s: float = Field(
+        30.0,
+        ge=0,
+        description="How often alerts are checked for escalation and links for LINK_DOWN (0: only by tick()). [s]",
+    )
+    smtp_host: str = Field("127.0.0.1", description="SMTP relay for e-mail escalation.")
+    smtp_port: int = Field(25, ge=1, le=65535)
+    smtp_sender: str = Field("flocktwin@localhost", description="From: of escalation e-mail.")
+    public_url: str = Field("", description="The dashboard's address as contacts reach it (links in notifications).")
 
     @field_validator("listen")
     @classmethod

@@ -9,7 +9,7 @@ import sqlalchemy as sa
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.security import OAuth2PasswordRequestForm
 
-from flocktwin.cloud import alerts, auth, db, farms, plans, readings, twinview, views
+from flocktwin.cloud import alerts, auth, db, escalation, farms, plans, readings, twinview, views
 from flocktwin.cloud.api import schemas as S
 from flocktwin.cloud.api.deps import NotFoundError, Service, User, remote, visible_farm
 from flocktwin.cloud.auth import AuthError, ForbiddenError, Role, audit
@@ -274,6 +274,30 @@ def ack_alert(svc: Service, who: User, alert_id: int, request: Request, body: S.
         alerts.acknowledge(conn, alert_id, who, svc.clock.now(), "" if body is None else body.note, remote(request))
     with svc.engine.connect() as conn:
         return next(x for x in alerts.list_alerts(conn, who, a["farm_id"], None, 10_000) if x["id"] == alert_id)
+
+
+@router.get("/farms/{farm}/contacts", tags=["alerts"])
+def contacts(svc: Service, who: User, farm: str) -> list[dict[str, Any]]:
+    """The farm's escalation chain, in order."""
+    visible_farm(svc, who, farm)
+    with svc.engine.connect() as conn:
+        return escalation.chain(conn, farm)
+
+
+@router.put("/farms/{farm}/contacts", tags=["alerts"])
+def set_contacts(svc: Service, who: User, farm: str, body: list[S.ContactIn], request: Request) -> list[dict[str, Any]]:
+    """Replace the farm's escalation chain: an unacknowledged alert goes to the first
+    contact, then to each next one ``after_min`` minutes after the previous."""
+    visible_farm(svc, who, farm)
+    who.require_write("change the escalation chain")
+    with svc.tx() as conn:
+        try:
+            escalation.set_chain(conn, farm, [c.model_dump() for c in body])
+        except escalation.EscalationError as exc:
+            raise farms.FarmError(str(exc)) from exc
+        audit(conn, svc.clock.now(), who, "farm.contacts", f"farm/{farm}", {"contacts": [c.model_dump() for c in body]},
+              remote(request))  # fmt: skip
+        return escalation.chain(conn, farm)
 
 
 # ----------------------------------------------------------------------------- flocks

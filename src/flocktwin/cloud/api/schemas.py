@@ -129,3 +129,10 @@ class AlertOut(BaseModel):
     acked_at: float | None
     ack_note: str | None
     escalation_level: int
+
+
+class ContactIn(_In):
+    name: str = Field(min_length=1, max_length=200)
+    channel: Literal["email", "webhook"]
+    address: str = Field(min_length=3, max_length=500, description="An e-mail address or an http(s):// URL.")
+    after_min: float = Field(30.0, gt=0, le=7 * 24 * 60, description="Wait before the next contact. [min]")

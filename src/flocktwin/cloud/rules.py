@@ -1,0 +1,273 @@
+"""The cloud's alert rules, with deduplication and hysteresis.
+
+Rules on the measurements (limits from the farm's blueprint, ``design.welfare``):
+
+- ``NH3_HIGH`` (critical): the house's NH3 (the mean over its sensors) above the limit
+  (20 ppm) for more than 15 min; cleared below limit - 2 ppm for 15 min;
+- ``CO2_HIGH`` (critical): CO2 above the limit (3,000 ppm), one minute's mean; cleared
+  below limit - 200 ppm for 15 min;
+- ``RH_HIGH`` (major): RH above the limit (90 %), one minute's mean; cleared below
+  limit - 5 % for 15 min;
+- ``SENSOR_FAULT`` (major, per sensor): no valid sample in an hour, or an hour's mean
+  outside the datasheet range, or the edge's ``FIELD_SENSOR_FAULT``; cleared by a good
+  hour (or ``FIELD_SENSOR_RESTORED``);
+- ``LINK_DOWN`` (major): no record for more than ``link_alert_after_h`` hours on the
+  cloud's clock; cleared by the next record.
+
+(A cloud override the edge refused is the edge's ``OVERRIDE_REJECTED`` event: see
+``alerts.py``.) The measurement rules run when an hour's last record (its snapshot)
+arrives, on the swinging-door histories of that hour and the ``hold`` before it, rebuilt
+on a 1-min grid (within the door's bound of every 1-Hz sample, half a sensor's accuracy).
+Deduplication: one active alert per rule and farm (``dedup_key``); a new one only after the
+last cleared. Each alert is keyed on its rule and raise time (``source_key``), so
+evaluating the same hours again (a replay, a restart) raises nothing twice. The raise and
+clear times are the records' own (the moment the condition held), not the arrival's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from flocktwin.cloud import db, readings
+from flocktwin.cloud.alerts import OPEN, insert_ignore
+from flocktwin.config.design import HouseDesign
+
+GRID_S = 60.0
+CLEAR_HOLD_S = 900.0
+
+
+@dataclass(frozen=True)
+class ThresholdRule:
+    code: str
+    prefix: str  # the sensor group (their mean is the house's value)
+    limit_key: str  # the welfare field of the blueprint
+    hold_s: float  # above the limit this long before raising [s]
+    margin: float  # cleared below limit - margin for CLEAR_HOLD_S [signal units]
+    severity: str
+    what: str
+    unit: str
+
+    def limit(self, design: HouseDesign) -> float:
+        return float(getattr(design.welfare, self.limit_key))
+
+
+THRESHOLDS = (
+    ThresholdRule("NH3_HIGH", "nh3_", "nh3_max_ppm", 900.0, 2.0, "critical", "NH3", "ppm"),
+    ThresholdRule("CO2_HIGH", "co2_", "co2_max_ppm", 0.0, 200.0, "critical", "CO2", "ppm"),
+    ThresholdRule("RH_HIGH", "rh_", "rh_max_pct", 0.0, 5.0, "major", "RH", "%"),
+)
+
+
+def active(conn: Connection, farm: str, dedup_key: str) -> dict[str, Any] | None:
+    a = db.alerts.c
+    r = conn.execute(
+        sa.select(db.alerts).where(a.farm_id == farm, a.dedup_key == dedup_key, a.cleared_at.is_(None)).limit(1)
+    ).first()
+    return None if r is None else dict(r._mapping)
+
+
+def raise_alert(
+    conn: Connection,
+    farm: str,
+    code: str,
+    dedup_key: str,
+    severity: str,
+    title: str,
+    t: float,
+    detail: dict[str, Any],
+    source: str = "cloud",
+) -> int | None:
+    """A new alert unless one is active for ``dedup_key``; its id, or None."""
+    if active(conn, farm, dedup_key) is not None:
+        return None
+    key = f"rule:{dedup_key}@{t:.0f}"
+    ok = insert_ignore(
+        conn,
+        db.alerts,
+        {
+            "farm_id": farm,
+            "code": code,
+            "severity": severity,
+            "status": OPEN,
+            "title": title[:500],
+            "detail_json": json.dumps(detail, separators=(",", ":"), default=str),
+            "raised_at": t,
+            "source": source,
+            "source_key": key,
+            "dedup_key": dedup_key,
+        },
+    )
+    if not ok:
+        return None
+    return conn.execute(
+        sa.select(db.alerts.c.id).where(db.alerts.c.farm_id == farm, db.alerts.c.source_key == key)
+    ).scalar_one()
+
+
+def clear_alert(conn: Connection, farm: str, dedup_key: str, t: float) -> bool:
+    a = db.alerts.c
+    res = conn.execute(
+        sa.update(db.alerts)
+        .where(a.farm_id == farm, a.dedup_key == dedup_key, a.cleared_at.is_(None), a.raised_at <= t)
+        .values(cleared_at=t)
+    )
+    return res.rowcount > 0
+
+
+def group_trace(conn: Connection, farm: str, prefix: str, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mean over a sensor group's door-rebuilt traces on a 1-min grid over [t0, t1]
+    (NaN where no sensor has data)."""
+    names = [n for n in readings.signal_names(conn, farm) if n.startswith(prefix) and n != "rh_out"]
+    grid = np.arange(math.ceil(t0 / GRID_S) * GRID_S, t1 + 1e-9, GRID_S)
+    if not names or grid.size == 0:
+        return grid, np.full(grid.size, np.nan)
+    cols = []
+    for s in readings.history(conn, farm, names, grid[0], max(grid[-1], grid[0] + GRID_S), GRID_S, epoch=0.0):
+        v = np.array([np.nan if x is None else x for x in s.v], dtype=float)[: grid.size]
+        cols.append(np.pad(v, (0, grid.size - v.size), constant_values=np.nan))
+    m = np.vstack(cols)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN minute is NaN, as meant
+        mean = np.nanmean(m, axis=0)
+    return grid, mean
+
+
+def _first_run(t: np.ndarray, cond: np.ndarray, hold_s: float, after: float) -> float | None:
+    """The first time after ``after`` at which ``cond`` has held for ``hold_s`` (runs
+    on the 1-min grid; a sample counts for the minute it ends)."""
+    start = None
+    for ti, c in zip(t, cond, strict=True):
+        if c:
+            if start is None:
+                start = ti - GRID_S if hold_s > 0 else ti
+            if ti - start >= hold_s and ti > after:
+                return float(ti)
+        else:
+            start = None
+    return None
+
+
+def alert_at(conn: Connection, farm: str, dedup_key: str, t: float) -> dict[str, Any] | None:
+    """The rule's alert active at time ``t`` (raised at or before it, not cleared by it)."""
+    a = db.alerts.c
+    r = conn.execute(
+        sa.select(db.alerts)
+        .where(a.farm_id == farm, a.dedup_key == dedup_key, a.raised_at <= t)
+        .where(sa.or_(a.cleared_at.is_(None), a.cleared_at > t))
+        .order_by(a.raised_at.desc())
+        .limit(1)
+    ).first()
+    return None if r is None else dict(r._mapping)
+
+
+def evaluate_hour(conn: Connection, farm: str, design: HouseDesign, t_end: float, span_s: float = 3600.0) -> list[int]:
+    """Run the threshold rules over the hour ending at ``t_end`` (records' clock) and the
+    hold before it; the ids of the alerts raised. The alerts already stored are the
+    rule's state: an alert active at the hour's start continues (no second one), one
+    cleared already stays as it was, so evaluating an hour again changes nothing."""
+    new = []
+    for rule in THRESHOLDS:
+        lim = rule.limit(design)
+        look = max(rule.hold_s, CLEAR_HOLD_S) + GRID_S
+        t, v = group_trace(conn, farm, rule.prefix, t_end - span_s - look, t_end)
+        if t.size == 0:
+            continue
+        key = rule.code
+        after = t_end - span_s
+        cur = alert_at(conn, farm, key, after)
+        for _ in range(1000):  # bounded: each pass moves ``after`` forward
+            if cur is None:
+                tr = _first_run(t, np.nan_to_num(v, nan=-np.inf) > lim, rule.hold_s, after)
+                if tr is None:
+                    break
+                peak = float(np.nanmax(np.where(t >= tr - rule.hold_s, v, np.nan)))
+                title = f"{rule.what} above {lim:g} {rule.unit}" + (
+                    f" for more than {rule.hold_s / 60:.0f} min" if rule.hold_s else ""
+                )
+                aid = raise_alert(conn, farm, rule.code, key, rule.severity, title, tr,
+                                  {"limit": lim, "peak": peak, "hold_s": rule.hold_s})  # fmt: skip
+                if aid is not None:
+                    new.append(aid)
+                cur, after = alert_at(conn, farm, key, tr), tr
+                if cur is None:
+                    break
+            if cur["cleared_at"] is not None:  # its end is known already
+                cur, after = None, float(cur["cleared_at"])
+                continue
+            tc = _first_run(t, np.nan_to_num(v, nan=np.inf) < lim - rule.margin, CLEAR_HOLD_S, after)
+            if tc is None:
+                break
+            clear_alert(conn, farm, key, tc)
+            cur, after = None, tc
+    return new
+
+
+def sensor_faults(conn: Connection, farm: str, design: HouseDesign, stats: dict[str, Any]) -> list[int]:
+    """SENSOR_FAULT per sensor from one hour's statistics (no valid sample, or the mean
+    outside the datasheet range); a good hour clears it."""
+    new = []
+    t = float(stats["t"])
+    for name, s in stats["signals"].items():
+        rng = readings.datasheet_range(design, name)
+        if rng is None:  # actuator positions, outdoor air from the weather station, pressure
+            continue
+        mean = s.get("mean")
+        n = int(s.get("n", 0))
+        reason = None
+        if n == 0 or mean is None or not math.isfinite(float(mean)):
+            reason = "no valid sample in the hour"
+        elif not rng[0] <= float(mean) <= rng[1]:
+            reason = f"hour mean {float(mean):g} outside the sensor's range {rng[0]:g}..{rng[1]:g}"
+        key = f"SENSOR_FAULT:{name}"
+        if reason is not None:
+            aid = raise_alert(conn, farm, "SENSOR_FAULT", key, "major", f"sensor {name}: {reason}", t,
+                              {"sensor": name, "reason": reason})  # fmt: skip
+            if aid is not None:
+                new.append(aid)
+        else:
+            clear_alert(conn, farm, key, t)
+    return new
+
+
+def edge_sensor_event(conn: Connection, farm: str, ev: dict[str, Any]) -> int | None:
+    """The edge's FIELD_SENSOR_FAULT / FIELD_SENSOR_RESTORED events (a plant's own
+    health report) raise and clear SENSOR_FAULT for the sensor they name."""
+    code = ev.get("code")
+    detail = ev.get("detail") or {}
+    name = str(detail.get("signal") or detail.get("sensor") or detail.get("name") or "plant")
+    key = f"SENSOR_FAULT:{name}"
+    if code == "FIELD_SENSOR_FAULT":
+        return raise_alert(conn, farm, "SENSOR_FAULT", key, "major", f"sensor {name}: fault reported by the edge",
+                           float(ev["t"]), detail, source="edge")  # fmt: skip
+    if code == "FIELD_SENSOR_RESTORED":
+        clear_alert(conn, farm, key, float(ev["t"]))
+    return None
+
+
+def link_down(conn: Connection, now: float, after_s: float) -> list[int]:
+    """LINK_DOWN for every farm not heard from for ``after_s`` on the cloud's clock (raised
+    at the moment it became true: last contact + after_s)."""
+    new = []
+    f = db.farms.c
+    rows = conn.execute(
+        sa.select(f.id, f.last_contact).where(f.last_contact.is_not(None), f.last_contact < now - after_s)
+    )
+    for farm, last in rows:
+        aid = raise_alert(conn, farm, "LINK_DOWN", "LINK_DOWN", "major",
+                          f"no record from the edge for more than {after_s / 3600:g} h", float(last) + after_s,
+                          {"last_contact": float(last), "after_s": after_s})  # fmt: skip
+        if aid is not None:
+            new.append(aid)
+    return new
+
+
+def link_up(conn: Connection, farm: str, now: float) -> None:
+    clear_alert(conn, farm, "LINK_DOWN", now)
