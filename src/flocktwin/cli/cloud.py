@@ -1,8 +1,13 @@
-"""The cloud process (``flocktwin cloud``): the ingester and the HTTP application."""
+"""The cloud process (``flocktwin cloud``: the ingester and the HTTP application) and
+``flocktwin demo`` (an embedded broker, the cloud and a few edges on accelerated testbed
+houses in one process)."""
 
 from __future__ import annotations
 
 import secrets
+import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -168,3 +173,156 @@ def cloud(
     if not c.status.ever_connected:
         console.print(f"[red]cloud:[/red] never connected: {c.status.problem or 'no broker answered'}", soft_wrap=True)
         raise typer.Exit(1)
+
+
+# ----------------------------------------------------------------------------- demo
+FARMS = ("farm-north", "farm-east", "farm-south")
+
+
+class _StoppedError(Exception):
+    """The demo is ending: raised by a house's next step."""
+
+
+class _Stoppable:
+    """A plant that stops its gateway's run at the next step once ``stop`` is set (the
+    gateway has no stop of its own; its run ends between two steps, as at the end)."""
+
+    def __init__(self, plant: object, stop: threading.Event) -> None:
+        self._plant, self._stop = plant, stop
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._plant, name)
+
+    def advance(self, u: dict, dt: float) -> object:
+        if self._stop.is_set():
+            raise _StoppedError
+        return self._plant.advance(u, dt)  # type: ignore[attr-defined]
+
+
+@app.command()
+def demo(
+    listen: Annotated[str, typer.Option(help="HTTP HOST:PORT of the dashboard and API.")] = "127.0.0.1:8080",
+    admin_password: Annotated[
+        str | None,
+        typer.Option(
+            help="Password of the user 'admin'; without it one is generated and printed.",
+            envvar="FLOCKTWIN_ADMIN_PASSWORD",
+        ),
+    ] = None,
+    farms: Annotated[int, typer.Option(min=1, max=len(FARMS), help="Edges (testbed houses) to run.")] = 3,
+    speed: Annotated[float, typer.Option(help="Simulated seconds per wall second of every house.")] = 360.0,
+    hours: Annotated[float, typer.Option(help="Simulated hours each edge runs.")] = 24.0 * 7,
+    duration: Annotated[float, typer.Option(help="Wall seconds to run (0 = until interrupted).")] = 0.0,
+    store: Annotated[
+        Path | None, typer.Option(help="SQLite store (default: a new one in a temporary folder).")
+    ] = None,
+    broker_port: Annotated[int, typer.Option(help="Port of the embedded MQTT broker (0: any free one).")] = 0,
+) -> None:
+    """The whole chain on this machine: an embedded MQTT broker, the cloud service (API,
+    dashboard, alerts) and 1-3 edge gateways, each driving an accelerated testbed house
+    with its curve controller. Open the printed address and log in as 'admin'.
+
+    Exit codes: 0 after Ctrl-C or --duration; 2 bad options or a taken port."""
+    import socket
+
+    from flocktwin.clock import SystemClock
+    from flocktwin.cloud import farms as farm_db
+    from flocktwin.cloud.broker import EmbeddedBroker, PortInUseError
+    from flocktwin.cloud.settings import SettingsError, load_settings
+    from flocktwin.control import load_controller
+    from flocktwin.edge.gateway import EdgeGateway
+    from flocktwin.edge.mqtt import MqttTransport
+    from flocktwin.edge.outbox import Outbox
+    from flocktwin.testbed.house import make_house
+
+    if speed <= 0 or hours <= 0:
+        console.print("[red]error:[/red] --speed and --hours must be positive", soft_wrap=True)
+        raise typer.Exit(2)
+    work = Path(tempfile.mkdtemp(prefix="flocktwin-demo-"))
+    if broker_port == 0:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            broker_port = s.getsockname()[1]
+    try:
+        settings = load_settings(
+            None,
+            {"store": str(store or work / "cloud.db"), "listen": listen, "broker": f"127.0.0.1:{broker_port}",
+             "design": "default"},
+        )  # fmt: skip
+    except SettingsError as exc:
+        console.print(f"[red]error:[/red] {exc}", soft_wrap=True)
+        raise typer.Exit(2) from exc
+    cfg = _config("default", None, {})
+    try:
+        broker = EmbeddedBroker(broker_port, "127.0.0.1")
+    except PortInUseError as exc:
+        console.print(f"[red]error:[/red] port {broker_port} on 127.0.0.1 is taken; choose another with --broker-port",
+                      soft_wrap=True)  # fmt: skip
+        raise typer.Exit(2) from exc
+    try:
+        svc = start_service(settings, admin_password, True, cfg.design_view())
+    except typer.Exit:
+        broker.kill()
+        raise
+    import logging
+
+    logging.getLogger("amqtt").setLevel(logging.CRITICAL)  # its per-client chatter at the edges' disconnects
+    clock = SystemClock()
+    stop = threading.Event()
+    gateways: list[EdgeGateway] = []
+    threads: list[threading.Thread] = []
+    outboxes: list[Outbox] = []
+    for i, farm in enumerate(FARMS[:farms]):
+        house = make_house(cfg, seed=i + 1)
+        svc.register_farm(farm, farm.replace("-", " ").title(), house.design)
+        with svc.tx() as conn:
+            farm_db.create_flock(conn, farm, clock.now(), house.design.flock.birds_placed, house.design.flock.strain,
+                                 f"{farm} flock 1")  # fmt: skip
+        ob = Outbox(work / f"{farm}.db")
+        outboxes.append(ob)
+        transport = MqttTransport(farm, "127.0.0.1", broker_port, farm, None, clock=clock)
+        gw = EdgeGateway(_Stoppable(house, stop), load_controller("curve"), ob, transport, clock, farm, house.design)
+        gateways.append(gw)
+
+        def run(gw: EdgeGateway = gw) -> None:
+            try:
+                gw.run(hours, speed)
+            except _StoppedError:
+                pass
+            except Exception:  # one edge failing must not end the demo; the log says why
+                logging.getLogger("flocktwin.demo").exception("demo: edge %s stopped", gw.farm)
+
+        th = threading.Thread(target=run, daemon=True, name=f"edge-{farm}")
+        threads.append(th)
+    for th in threads:
+        th.start()
+    console.print(
+        f"demo: {farms} edges ({', '.join(FARMS[:farms])}) on testbed houses at {speed:g}x"
+        f" (one simulated hour every {3600 / speed:.0f} s), embedded broker on 127.0.0.1:{broker_port},"
+        f" store {settings.store}",
+        soft_wrap=True,
+    )
+    console.print(f"demo: open {svc.url}/ and log in as 'admin'; Ctrl-C stops", soft_wrap=True)
+    _stop_on_sigterm()
+    t0 = time.monotonic()
+    try:
+        while (duration <= 0 or time.monotonic() - t0 < duration) and any(th.is_alive() for th in threads):
+            time.sleep(0.5)
+        while duration > 0 and time.monotonic() - t0 < duration:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop.set()
+        for gw, th in zip(gateways, threads, strict=True):
+            th.join(10)
+            try:
+                gw.close()
+            except Exception as exc:  # closing anyway
+                console.print(f"demo: edge {gw.farm} did not close cleanly: {exc}", soft_wrap=True)
+        svc.stop()
+        broker.kill()
+        for ob in outboxes:
+            ob.close()
+    n = svc.mqtt.ingested if svc.mqtt is not None else 0
+    console.print(f"demo: {n} records stored from {farms} edges", soft_wrap=True)
