@@ -86,7 +86,7 @@ from flocktwin.twin.layout import (
     Y_RH,
     Y_T,
 )
-from flocktwin.twin.residual.kernel import has_residual, residual_add_f, residual_add_jue, residual_add_jx
+from flocktwin.twin.residual.kernel import has_residual, residual_add_f, residual_add_jacobians, residual_add_jx
 from flocktwin.twin.terms import CO2_HOUSE_M3_H_HPU, CP_OVER_HFG_G, LATENT_J_G, _bio, flows
 
 __all__ = ["CO2_HOUSE_M3_H_HPU", "CP_OVER_HFG_G", "LATENT_J_G", "flows"]
@@ -139,6 +139,14 @@ def f_into(t, x, u, w, p, dx):
 @njit(cache=True)
 def jacobian_x(x, u, w, p, A):
     """Fill A = df/dx in place (used by the EKF without allocating)."""
+    _jacobian_x_physics(x, u, w, p, A)
+    if has_residual(p):
+        residual_add_jx(x, u, w, p, A)
+
+
+@njit(cache=True)
+def _jacobian_x_physics(x, u, w, p, A):
+    """A = df/dx of the physics alone, in place."""
     A[:, :] = 0.0
     qv, _ = flows(x, u, p)
     nb, hpa, sens, tot, dsens, dtot = _bio(x, w, p)
@@ -177,15 +185,13 @@ def jacobian_x(x, u, w, p, A):
     A[X_W, X_M] = th * nb * dhpa_dm * lat * kl
     A[X_W, X_MET] = nb * hpa * lat * kl
     A[X_W, X_GW] = 1.0 / (p[P_RHO] * V)
-    if has_residual(p):
-        residual_add_jx(x, u, w, p, A)
 
 
 @njit(cache=True)
 def jacobians(t, x, u, w, p):
     """Exact Jacobians (A, B, E) of :func:`f` at (x, u, w)."""
     A = np.zeros((NX, NX))
-    jacobian_x(x, u, w, p, A)
+    _jacobian_x_physics(x, u, w, p, A)
     B = np.zeros((NX, NU))
     E = np.zeros((NX, NW))
     qv, qtu = flows(x, u, p)
@@ -226,8 +232,8 @@ def jacobians(t, x, u, w, p):
     E[X_W, W_TWB] = -qtu * pad * CP_OVER_HFG_G / V
     E[X_W, W_ACT] = th * nb * hpa * lat * kl / max(w[W_ACT], 1e-9)
     E[X_W, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * lat * kl if nb > 0 else 0.0
-    if has_residual(p):
-        residual_add_jue(x, u, w, p, B, E)
+    if has_residual(p):  # one forward pass and one reverse sweep for A, B and E
+        residual_add_jacobians(x, u, w, p, A, B, E)
     return A, B, E
 
 

@@ -224,47 +224,38 @@ def mlp_forward(p, phi, xi, live, a1, h1, h2, z):
 
 
 @njit(cache=True)
-def mlp_jacobian(p, live, h1, h2, cols, J, G):
+def mlp_jacobian(p, live, h1, h2, cols, J):
     """J (N_OUT, len(cols)) = dz/dφ for the feature columns ``cols``, after
     :func:`mlp_forward` filled ``live``, h1 and h2 (ReLU derivative 1 where the unit is
-    active; clipped inputs have zero derivative). G: work array (N_H, len(cols)).
+    active; clipped inputs have zero derivative).
 
-    Right to left over the active units only: G1 = D1 W1[:, cols] diag(live/sd), then
-    G = D2 W2 G1 (rows of W2 are contiguous), J = diag(s) W3 G."""
+    Reverse mode over the active units (six outputs against 21 inputs):
+    R = diag(s) W3 D2 W2 (N_OUT × N_H), row sweeps over the active second-layer units,
+    then dz/dξ = R D1 W1 over the active first-layer units; contiguous rows, so the inner
+    loops vectorise."""
     r = NP
     nc = cols.shape[0]
-    act1 = np.empty(N_H, dtype=np.int64)
-    n1 = 0
-    for j in range(N_H):
-        if h1[j] > 0.0:
-            act1[n1] = j
-            n1 += 1
-    G1 = np.empty((n1, nc))
-    for a in range(n1):
-        base = r + O_W1 + act1[a] * N_IN
-        for c in range(nc):
-            i = cols[c]
-            G1[a, c] = p[base + i] * live[i] / p[r + O_SD + i]
+    R = np.zeros((N_OUT, N_H))
     for k in range(N_H):
         if h2[k] > 0.0:
-            base = r + O_W2 + k * N_H
-            for c in range(nc):
-                acc = 0.0
-                for a in range(n1):
-                    acc += p[base + act1[a]] * G1[a, c]
-                G[k, c] = acc
-        else:
-            for c in range(nc):
-                G[k, c] = 0.0
-    for o in range(N_OUT):
-        so = p[r + O_SOUT + o]
-        base = r + O_W3 + o * N_H
-        for c in range(nc):
-            acc = 0.0
-            for k in range(N_H):
-                if h2[k] > 0.0:
-                    acc += p[base + k] * G[k, c]
-            J[o, c] = acc * so
+            base2 = r + O_W2 + k * N_H
+            for o in range(N_OUT):
+                c = p[r + O_SOUT + o] * p[r + O_W3 + o * N_H + k]
+                for jj in range(N_H):
+                    R[o, jj] += c * p[base2 + jj]
+    Jf = np.zeros((N_OUT, N_IN))
+    for jj in range(N_H):
+        if h1[jj] > 0.0:
+            base1 = r + O_W1 + jj * N_IN
+            for o in range(N_OUT):
+                c = R[o, jj]
+                for i in range(N_IN):
+                    Jf[o, i] += c * p[base1 + i]
+    for c in range(nc):
+        i = cols[c]
+        g = live[i] / p[r + O_SD + i]
+        for o in range(N_OUT):
+            J[o, c] = Jf[o, i] * g
 
 
 @njit(cache=True)
@@ -304,6 +295,7 @@ X_COLS = np.array([X_TA, X_TW, X_CO2, X_NH3, X_W], dtype=np.int64)  # states amo
 U_COLS = np.array([12, 13, 14, 15], dtype=np.int64)  # feature columns of u
 W_COLS = np.array([5, 6, 7, 8, 9, 10, 11], dtype=np.int64)  # feature columns of w
 FX = np.array([0, 1, 2, 3, 4], dtype=np.int64)
+ALL_COLS = np.arange(16, dtype=np.int64)  # every feature but the context
 
 
 @njit(cache=True)
@@ -381,52 +373,70 @@ def _basis_derivatives_x(x, u, w, p, z, A):
 
 
 @njit(cache=True)
-def residual_add_jx(x, u, w, p, A):
-    """A += d(M z)/dx, exact: the MLP's Jacobian through the state features plus the
-    basis' own state dependence."""
+def _forward_and_jacobian(x, u, w, p, z, M, J):
+    """One forward pass and one reverse sweep: z (N_OUT,), the basis M (5, N_OUT) and
+    J (N_OUT, 16) = dz/dφ over the non-context features (state, weather, inputs)."""
     phi = np.empty(N_IN)
     xi = np.empty(N_IN)
     live = np.empty(N_IN)
     a1 = np.empty(N_H)
     h1 = np.empty(N_H)
     h2 = np.empty(N_H)
-    z = np.empty(N_OUT)
-    M = np.empty((5, N_OUT))
-    J = np.empty((N_OUT, 5))
-    G = np.empty((N_H, 5))
     features(x, u, w, p, phi)
     mlp_forward(p, phi, xi, live, a1, h1, h2, z)
     channel_basis(x, u, w, p, M)
-    mlp_jacobian(p, live, h1, h2, FX, J, G)
+    mlp_jacobian(p, live, h1, h2, ALL_COLS, J)
+
+
+@njit(cache=True)
+def _apply_x(x, u, w, p, z, M, J, A):
+    """A += M dz/dx + sum_j z_j dM[:, j]/dx."""
     for r in range(4):
         for c in range(5):
             acc = 0.0
             for j in range(N_OUT):
-                acc += M[r, j] * J[j, c]
+                acc += M[r, j] * J[j, FX[c]]
             A[ROWS[r], X_COLS[c]] += acc
     _basis_derivatives_x(x, u, w, p, z, A)
 
 
 @njit(cache=True)
-def residual_add_jue(x, u, w, p, B, E):
-    """B += d(M z)/du and E += d(M z)/dw, exact."""
-    phi = np.empty(N_IN)
-    xi = np.empty(N_IN)
-    live = np.empty(N_IN)
-    a1 = np.empty(N_H)
-    h1 = np.empty(N_H)
-    h2 = np.empty(N_H)
+def residual_add_jx(x, u, w, p, A):
+    """A += d(M z)/dx, exact: the MLP's Jacobian through the state features plus the
+    basis' own state dependence (the EKF's call)."""
     z = np.empty(N_OUT)
     M = np.empty((5, N_OUT))
-    Ju = np.empty((N_OUT, 4))
-    Gu = np.empty((N_H, 4))
-    Jw = np.empty((N_OUT, 7))
-    Gw = np.empty((N_H, 7))
-    features(x, u, w, p, phi)
-    mlp_forward(p, phi, xi, live, a1, h1, h2, z)
-    channel_basis(x, u, w, p, M)
-    mlp_jacobian(p, live, h1, h2, U_COLS, Ju, Gu)
-    mlp_jacobian(p, live, h1, h2, W_COLS, Jw, Gw)
+    J = np.empty((N_OUT, ALL_COLS.shape[0]))
+    _forward_and_jacobian(x, u, w, p, z, M, J)
+    _apply_x(x, u, w, p, z, M, J, A)
+
+
+@njit(cache=True)
+def residual_add_jue(x, u, w, p, B, E):
+    """B += d(M z)/du and E += d(M z)/dw, exact."""
+    z = np.empty(N_OUT)
+    M = np.empty((5, N_OUT))
+    J = np.empty((N_OUT, ALL_COLS.shape[0]))
+    _forward_and_jacobian(x, u, w, p, z, M, J)
+    _apply_ue(x, u, w, p, z, M, J, B, E)
+
+
+@njit(cache=True)
+def residual_add_jacobians(x, u, w, p, A, B, E):
+    """A, B, E += the residual's exact derivatives, one forward pass and one reverse sweep
+    (the MPC's linearisation)."""
+    z = np.empty(N_OUT)
+    M = np.empty((5, N_OUT))
+    J = np.empty((N_OUT, ALL_COLS.shape[0]))
+    _forward_and_jacobian(x, u, w, p, z, M, J)
+    _apply_x(x, u, w, p, z, M, J, A)
+    _apply_ue(x, u, w, p, z, M, J, B, E)
+
+
+@njit(cache=True)
+def _apply_ue(x, u, w, p, z, M, J, B, E):
+    """B += d(M z)/du, E += d(M z)/dw: the MLP through the input and weather features,
+    and the basis' own dependence on u (ventilation flow) and w (outdoor values, flock)."""
     ucol = (U_SW, U_TU, U_HT, U_PAD)
     uscale = (1.0, 1.0, 1.0 / max(p[NP + H_HEATER_KW], 1e-9), 1.0)
     ang = TWO_PI * (w[W_AGE] + p[NP + H_TOD0])
@@ -437,12 +447,12 @@ def residual_add_jue(x, u, w, p, B, E):
         for c in range(4):
             acc = 0.0
             for j in range(N_OUT):
-                acc += M[r, j] * Ju[j, c]
+                acc += M[r, j] * J[j, U_COLS[c]]
             B[ROWS[r], ucol[c]] += acc * uscale[c]
         for c in range(7):
             acc = 0.0
             for j in range(N_OUT):
-                acc += M[r, j] * Jw[j, c]
+                acc += M[r, j] * J[j, W_COLS[c]]
             E[ROWS[r], wcol[c]] += acc * wscale[c]
     # the basis' own dependence on u (ventilation flow) and w (outdoor values, flock, age)
     V = p[P_V]
