@@ -89,3 +89,15 @@ def bench_loop(
     from flocktwin.bench_control import bench_loop as run
 
     _emit(run(days=days, control=_control(control), repeat=repeat), json_out, "closed-loop benchmark")
+
+
+@bench_app.command("hybrid")
+def bench_hybrid(
+    model: Annotated[Path | None, typer.Option(help="A trained residual (.npz from flocktwin hybrid).")] = None,
+    calls: Annotated[int, typer.Option(help="Calls per timed loop (best of five).")] = 20000,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """The hybrid twin's residual at the edge: inference and exact Jacobians per call (goal <= 20 us)."""
+    from flocktwin.twin.residual.bench import bench_hybrid_from as run
+
+    _emit(run(model=model, calls=calls), json_out, "hybrid residual benchmark (one core)")
