@@ -80,7 +80,9 @@ def make_service(url: str, clock=None, **settings):
     from flocktwin.cloud.service import CloudService
     from flocktwin.cloud.settings import CloudSettings
 
-    s = CloudSettings(store=url, listen="127.0.0.1:0", broker=None, **{**FAST_HASH, **settings})
+    # twin_sync off: the soft-sync scoring (tests/test_soft_sync_process.py) compiles the twin's
+    # simulator, ~10 s on a cold numba cache, and nothing here reads its figures
+    s = CloudSettings(store=url, listen="127.0.0.1:0", broker=None, **{**FAST_HASH, "twin_sync": False, **settings})
     svc = CloudService(s, clock or SimClock(DAY0))
     svc.open()
     return svc

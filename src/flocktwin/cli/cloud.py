@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from flocktwin.cli._app import _config, _stop_on_sigterm, app, console
+from flocktwin.cli._app import _config, _emit, _stop_on_sigterm, app, bench_app, console
 
 DEFAULT_LISTEN = "127.0.0.1:8080"
 
@@ -326,3 +326,36 @@ def demo(
             ob.close()
     n = svc.mqtt.ingested if svc.mqtt is not None else 0
     console.print(f"demo: {n} records stored from {farms} edges", soft_wrap=True)
+
+
+# ----------------------------------------------------------------------------- bench ingest
+@bench_app.command("ingest")
+def bench_ingest(
+    store: Annotated[str | None, typer.Option(help="postgresql://… or SQLite path (default: a new file).")] = None,
+    farms: Annotated[int, typer.Option(min=1, max=1000, help="Simulated farms sending at once.")] = 10,
+    hours: Annotated[int, typer.Option(min=1, max=24 * 42, help="Hours of records per farm.")] = 6,
+    batch: Annotated[int, typer.Option(min=1, max=10_000, help="Records per store transaction.")] = 500,
+    threads: Annotated[int, typer.Option(min=1, max=16, help="Writer threads.")] = 2,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Records/s into the cloud store from N farms at once (the edge's own records, batched
+    transactions through the service), and the API's and farm page's latency meanwhile."""
+    from flocktwin.cloud import bench
+    from flocktwin.cloud.service import CloudService, ServiceError
+    from flocktwin.cloud.settings import SettingsError, load_settings
+
+    work = Path(tempfile.mkdtemp(prefix="flocktwin-bench-"))
+    try:
+        settings = load_settings(None, {"store": store or str(work / "cloud.db"), "listen": "127.0.0.1:0",
+                                        "broker": None, "escalation_tick_s": 0})  # fmt: skip
+        svc = CloudService(settings, default_design=_config("default", None, {}).design_view())
+        svc.open()
+        svc.start()
+    except (SettingsError, ServiceError) as exc:
+        console.print(f"[red]error:[/red] {exc}", soft_wrap=True)
+        raise typer.Exit(2) from exc
+    try:
+        res = bench.ingest(svc, farms, hours, batch, epoch=time.time() - hours * 3600.0, threads=threads)
+    finally:
+        svc.stop()
+    _emit(res, json_out, "cloud ingest")

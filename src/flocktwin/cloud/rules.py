@@ -174,8 +174,14 @@ def evaluate_hour(conn: Connection, farm: str, design: HouseDesign, t_end: float
     rule's state: an alert active at the hour's start continues (no second one), one
     cleared already stays as it was, so evaluating an hour again changes nothing."""
     new = []
+    hour = readings.bodies(conn, farm, stream="stats", t0=t_end - 1.0, t1=t_end + 1.0, limit=1)
     for rule in THRESHOLDS:
         lim = rule.limit(design)
+        if hour and alert_at(conn, farm, rule.code, t_end - span_s) is None and active(conn, farm, rule.code) is None:
+            # the cheap common case: nothing active and no sensor's hourly max above the limit
+            mx = [s.get("max") for k, s in hour[0]["signals"].items() if k.startswith(rule.prefix) and k != "rh_out"]
+            if all(m is None or not m > lim for m in mx):
+                continue
         look = max(rule.hold_s, CLEAR_HOLD_S) + GRID_S
         t, v = group_trace(conn, farm, rule.prefix, t_end - span_s - look, t_end)
         if t.size == 0:
@@ -215,6 +221,12 @@ def sensor_faults(conn: Connection, farm: str, design: HouseDesign, stats: dict[
     outside the datasheet range); a good hour clears it."""
     new = []
     t = float(stats["t"])
+    a = db.alerts.c
+    faulty = set(
+        conn.execute(
+            sa.select(a.dedup_key).where(a.farm_id == farm, a.code == "SENSOR_FAULT", a.cleared_at.is_(None))
+        ).scalars()
+    )
     for name, s in stats["signals"].items():
         rng = readings.datasheet_range(design, name)
         if rng is None:  # actuator positions, outdoor air from the weather station, pressure
@@ -232,7 +244,7 @@ def sensor_faults(conn: Connection, farm: str, design: HouseDesign, stats: dict[
                               {"sensor": name, "reason": reason})  # fmt: skip
             if aid is not None:
                 new.append(aid)
-        else:
+        elif key in faulty:
             clear_alert(conn, farm, key, t)
     return new
 

@@ -224,53 +224,56 @@ class CloudService:
         return self.ingest_many([msg]) == 1
 
     def ingest_many(self, msgs: list[Envelope]) -> int:
-        """Store records in one transaction, then act on each new one (in order); the
-        number that were new."""
+        """Store records in one transaction, then act on the new ones (in order) in one
+        more; the number that were new."""
         with self._lock:
             if self._direct is None:
                 self._direct = CloudStore(self.settings.store)
             new = self._direct.ingest_many(list(msgs))
-        for m, n in zip(msgs, new, strict=True):
-            if n:
-                self.on_record(m)
-        return sum(new)
+        fresh = [m for m, n in zip(msgs, new, strict=True) if n]
+        if fresh:
+            with self.tx() as conn:
+                for m in fresh:
+                    self._act(conn, m)
+        return len(fresh)
 
     def on_record(self, msg: object) -> None:
-        """Everything a newly stored record changes (see the module docstring)."""
-        if not isinstance(msg, Envelope):
-            return
+        """Everything a newly stored record changes (see the module docstring), in one
+        transaction (the MQTT ingester calls this per record)."""
+        if isinstance(msg, Envelope):
+            with self.tx() as conn:
+                self._act(conn, msg)
+
+    def _act(self, conn: Connection, msg: Envelope) -> None:
         farm = msg.farm
         now = self.clock.now()
         if farm not in self._known:
-            with self.tx() as conn:
-                farms.ensure_farm(conn, farm, self.default_design, now)
+            farms.ensure_farm(conn, farm, self.default_design, now)
             self._known.add(farm)
         self._contact[farm] = now
         # the last contact at most every CONTACT_WRITE_S; the last record's time with every
         # hour's statistics and every event (a record of each hour carries the hour's end)
         if now - self._contact_written.get(farm, -np.inf) >= CONTACT_WRITE_S or isinstance(msg, Event | HourlyStats):
-            with self.tx() as conn:
-                farms.touch(conn, farm, now, msg.t)
-                rules.link_up(conn, farm, now)
+            farms.touch(conn, farm, now, msg.t)
+            rules.link_up(conn, farm, now)
             self._contact_written[farm] = now
-        if isinstance(msg, HourlyStats) or (isinstance(msg, Snapshot) and msg.stream == TWIN_STREAM):
+        if self.settings.twin_sync and (
+            isinstance(msg, HourlyStats) or (isinstance(msg, Snapshot) and msg.stream == TWIN_STREAM)
+        ):
             sync = self._sync.get(farm)
             if sync is None:
                 sync = self._sync[farm] = CloudTwinSync(self.design(farm))
             sync.on_message(msg)
         if isinstance(msg, Event):
             body = msg.model_dump(mode="json")
-            with self.tx() as conn:
-                alerts.from_event(conn, farm, body)
-                plans.from_event(conn, farm, body)
-                rules.edge_sensor_event(conn, farm, body)
+            alerts.from_event(conn, farm, body)
+            plans.from_event(conn, farm, body)
+            rules.edge_sensor_event(conn, farm, body)
         elif isinstance(msg, HourlyStats):
-            with self.tx() as conn:
-                rules.sensor_faults(conn, farm, self.design(farm), msg.model_dump(mode="json"))
+            rules.sensor_faults(conn, farm, self.design(farm), msg.model_dump(mode="json"))
         elif isinstance(msg, Snapshot) and msg.stream == "snapshot":
             # an hour's last record: its histories are in; the threshold rules run on them
-            with self.tx() as conn:
-                rules.evaluate_hour(conn, farm, self.design(farm), msg.t)
+            rules.evaluate_hour(conn, farm, self.design(farm), msg.t)
 
     # ------------------------------------------------------------------ helpers for the API
     @contextmanager
