@@ -148,3 +148,23 @@ def test_unreachable_barn_at_construction():
     y = plant.advance({"fan_sidewall": 20.0}, 10.0)
     assert math.isnan(y.latest()["temp_1"]) and plant.t == 10.0
     assert [e.kind for e in plant.events()] == ["comm_lost"]
+
+
+def test_first_write_is_bumpless():
+    """At connection the plant takes the barn's applied outputs (its ``out_*`` registers) as
+    the command of every input not commanded yet: the first write (remote mode, heartbeat)
+    leaves the barn's fans and heat where its curve had them, instead of at the minimum."""
+    with Barn(_cfg(), BarnConfig(port=0, speed=60.0)).start() as barn:
+        # about 60 barn seconds: the curve heats (144 kW) and its side-wall fans sit in the off
+        # phase of their 5-min timer (50-300 s), so no curve step changes an output below
+        time.sleep(1.0)
+        plant = ModbusPlant(DESIGN, ModbusPlantConfig(port=barn.address[1], speed=60.0))
+        before = barn.status().applied
+        assert before["heater"] > 0  # January, placement day: the curve heats
+        for n, v in plant.commands.items():
+            p = MAP.point(n)
+            assert v == decode(p, encode(p, before[n])), n  # the barn's output, rounded to its register
+        y = plant.advance({}, 1.0)
+        assert barn.status().mode == "remote"
+        assert barn.status().applied == plant.commands  # what the barn applied in local mode
+        assert not np.isnan(y.values[-1]).any()

@@ -350,6 +350,10 @@ class EdgeGateway:
             in_slot = self.plant_paced or t_start < base + (k + 1) * slot
             self.steps.add(now, ok and in_slot)
             k += 1
+        while k < n:  # a self-paced plant's clock ran past the end: the slots left were missed
+            self.steps.add(self.clock.now(), False)
+            self.stats.steps_missed += 1
+            k += 1
         if not self.plant_paced:
             self._wait_until(base + n * slot)
         if self._ts:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from flocktwin.edge.compression import hourly_stats, swinging_door
@@ -67,7 +69,7 @@ def hour_records(farm: str, names: list[str], t: np.ndarray, v: np.ndarray, t0: 
         cols = [j for j, n in enumerate(names) if n.startswith(prefix) and n != "rh_out"]
         if not cols:  # a house without this kind of sensor
             continue
-        m = np.nanmean(v[:, cols], axis=1)
+        m = _nanmean(v[:, cols], axis=1)  # NaN where no sensor of the kind had data
         above = m > lim
         was = state.get(f"ev/{prefix}", False)
         for k in np.nonzero(np.diff(np.concatenate([[was], above]).astype(int)))[0]:
@@ -89,7 +91,7 @@ def hour_records(farm: str, names: list[str], t: np.ndarray, v: np.ndarray, t0: 
                 )
             )
         state[f"ev/{prefix}"] = bool(above[-1])
-    snap = {n: float(np.nanmean(v[-60:, j])) for j, n in enumerate(names) if not n.startswith("pos_")}
+    snap = {n: float(_nanmean(v[-60:, j])) for j, n in enumerate(names) if not n.startswith("pos_")}
     out.append(
         (
             "snapshot",
@@ -99,3 +101,11 @@ def hour_records(farm: str, names: list[str], t: np.ndarray, v: np.ndarray, t0: 
         )
     )
     return out
+
+
+def _nanmean(a: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """``np.nanmean`` without its warning for all-NaN slices (a barn that gave no data for
+    a while: the mean is NaN, which is what the records should say)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(a, axis=axis)

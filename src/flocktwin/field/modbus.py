@@ -3,6 +3,8 @@
 
 Per ``advance(u, dt)`` it
 
+0. at connection, takes what the barn applies now (``out_*``, else the ``pos_*`` feedback)
+   as the command of every input the edge has not commanded yet (bumpless transfer);
 1. validates ``u`` against its spec and clips each command to the equipment limits (the
    blueprint's ratings intersected with the map's ranges; every clip is counted and kept
    as a :class:`~flocktwin.interface.ClipEvent`, never silent), so the edge never commands
@@ -205,10 +207,12 @@ class ModbusPlant:
         self.requests = 0
         self.failures = 0
         self._w_t: float | None = None  # wall time of the latest fresh sample [s]
+        self._decoded: dict[str, float] = {}  # every input-table point of the last poll
         snap = self._poll()  # the barn's time and a first look at its data
         if snap is not None:
             self._t, self._w_t = snap[0], self._clock.monotonic()
             self._read_watchdog()
+            self._adopt_outputs()
 
     # ------------------------------------------------------------------ the contract
     @property
@@ -355,6 +359,18 @@ class ModbusPlant:
                     self._clip_events.append(ClipEvent(self._t, s.name, req, val))
             self._cmd[s.name] = val
 
+    def _adopt_outputs(self) -> None:
+        """Bumpless transfer: an input the edge has not commanded yet keeps what the barn
+        applies now (``out_<input>``, else the ``pos_<input>`` feedback; clipped to the
+        limits), so the first write, remote mode and the heartbeat, does not switch the
+        barn's fans and heat to the inputs' minimum while the controller decides."""
+        for s in self.spec.inputs:
+            for key in (f"out_{s.name}", f"pos_{s.name}"):
+                v = self._decoded.get(key, math.nan)
+                if math.isfinite(v):
+                    self._cmd[s.name] = min(max(v, s.min), s.max)
+                    break
+
     def _read_watchdog(self) -> None:
         """Heartbeat at least three times per barn timeout (the ``heartbeat_timeout`` point)."""
         if not self.map.has("heartbeat_timeout") or self.map.point("heartbeat_timeout").table != "holding":
@@ -445,6 +461,7 @@ class ModbusPlant:
                     self._quality[n] = COMM
                 return None
             decoded.update(self.map.decode_span("input", start, r.registers[:count]))
+        self._decoded = decoded
         if self._has_clock:
             tb = decoded.get("barn_time", math.nan)
             if math.isnan(tb):
