@@ -26,6 +26,9 @@ class RunResult:
     inputs: pd.DataFrame  # commanded inputs at the log interval
     wall_s: float = 0.0
     notes: list[str] = field(default_factory=list)
+    # the plant's closure accumulators (layout B_*) at the start, every 7 days and the end:
+    # scoring code reads them for the weekly heat decomposition
+    balance_weeks: list[np.ndarray] = field(default_factory=list)
 
     def timeseries(self) -> pd.DataFrame:
         truth = self.house.oracle().log().set_index("t_s")
@@ -91,6 +94,9 @@ def run_closed_loop(
     last_u = dict.fromkeys(in_names, 0.0)
     next_log = log_dt
     next_prog = 0.0
+    weeks = [house.oracle().accumulators()[1]]
+    next_week = 7 * 86400.0
+    last_snap = house.t
     while house.t < total - 1e-6:
         if cloud is not None and house.t >= next_plan:
             plan = cloud.plan(house.t, controller.twin_snapshot(), getattr(controller, "u_prev", None))  # type: ignore[attr-defined]
@@ -114,6 +120,10 @@ def run_closed_loop(
             in_t.append(next_log)
             in_rows.append([last_u[n] for n in in_names])
             next_log += log_dt
+        if house.t >= next_week - 1e-6:
+            weeks.append(house.oracle().accumulators()[1])
+            next_week += 7 * 86400.0
+            last_snap = house.t
         if progress is not None and house.t >= next_prog:
             progress(min(house.t / total, 1.0))
             next_prog += total / 200.0
@@ -130,6 +140,7 @@ def run_closed_loop(
         sensors=sensors,
         inputs=inputs,
         wall_s=time.perf_counter() - t_wall,
+        balance_weeks=weeks if last_snap >= house.t - 1e-6 else [*weeks, house.oracle().accumulators()[1]],
     )
     if house.clip_count:
         res.notes.append(f"{house.clip_count} input commands were clipped to equipment limits")

@@ -16,6 +16,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from flocktwin.config.control import ControlConfig
@@ -88,6 +89,32 @@ def welfare_diagnostics(ts: pd.DataFrame, cfg: HouseConfig) -> dict[str, float]:
     return out
 
 
+# heat decomposition terms: closure accumulators (testbed layout B_E_*) summed per term
+BALANCE_TERMS = {
+    "ventilation": ("B_E_VENT",),
+    "envelope": ("B_E_ROOF", "B_E_WALL", "B_E_END", "B_E_DEEP"),
+    "evaporation": ("B_E_EVAP", "B_E_COND"),
+    "birds": ("B_E_BIRD",),
+    "heaters": ("B_E_HEAT",),
+}
+
+
+def heat_balance_by_week(weeks: list[np.ndarray]) -> dict[str, float]:
+    """The house's energy books per flock week from the plant's closure accumulators at the
+    week boundaries (scoring side): ``balance_kwh_week_<n>_<term>``, energy into the air and
+    structure by ventilation air, the envelope (roof, walls, ends, ground), evaporation and
+    condensation (litter, birds' latent share, pads), the birds' sensible heat and the
+    heaters; negative is a loss. Their sum is the change in stored heat. [kWh]"""
+    from flocktwin.testbed import layout as TL
+
+    out: dict[str, float] = {}
+    for n in range(len(weeks) - 1):
+        d = weeks[n + 1] - weeks[n]
+        for term, keys in BALANCE_TERMS.items():
+            out[f"balance_kwh_week_{n + 1}_{term}"] = float(sum(d[getattr(TL, k)] for k in keys) / 3.6e6)
+    return out
+
+
 def _run_one(cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_json: str | None = None) -> RunRow:
     """One closed-loop cycle (runs in a worker process)."""
     from flocktwin.control import load_controller
@@ -124,7 +151,7 @@ def _run_one(cfg_json: str, spec: RunSpec, out: str | None, plot: bool, control_
         days=spec.days,
         wall_s=wall,
         kpis=res.kpis,
-        diagnostics=welfare_diagnostics(res.timeseries(), cfg),
+        diagnostics={**welfare_diagnostics(res.timeseries(), cfg), **heat_balance_by_week(res.balance_weeks)},
         mpc=mpc,
         plot=plot_name,
     )

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from flocktwin.config.control import ControlConfig
 from flocktwin.config.models import HouseConfig
-from flocktwin.study.phase3 import CONTROLLERS, SEASONS, run_phase3
+from flocktwin.study.phase3 import BALANCE_TERMS, CONTROLLERS, SEASONS, run_phase3
 from flocktwin.study.results import StudyResult
 
 
@@ -51,6 +51,11 @@ def diagnostic_lines(study: dict[str, object]) -> list[str]:
                 weeks = [v for k, v in sorted(dg.items()) if k.startswith("heat_kwh_week_")]
                 if weeks:
                     lines.append(f"{ctl} {season}, heat by week kWh: " + " / ".join(f"{v:,.0f}" for v in weeks))
+                for term in BALANCE_TERMS:
+                    per = [v for k, v in sorted(dg.items()) if k.startswith("balance_kwh_week_") and k.endswith(term)]
+                    if per:
+                        mwh = " / ".join(f"{v / 1e3:+.1f}" for v in per)
+                        lines.append(f"{ctl} {season}, {term} by week MWh: {mwh}")
     for name, per in study.get("comparisons", {}).items():  # type: ignore[union-attr]
         for season, c in per.items():
             lines.append(
