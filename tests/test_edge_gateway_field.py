@@ -35,9 +35,12 @@ class BarnLike(TimerPlant):
         self.late_every, self.late_s, self.events_per_advance = late_every, late_s, events_per_advance
         self.dts: list[float] = []
         self._pending: list[Ev] = []
+        self.dead: tuple[float, float] = (0.0, 0.0)  # plant time span in which no write is answered [s]
+        self.delivered = True
 
     def advance(self, u: Mapping[str, float], dt: float) -> Measurements:
         self.dts.append(dt)
+        self.delivered = not self.dead[0] <= self.t < self.dead[1]
         extra = self.late_s if self.late_every and len(self.dts) % self.late_every == 0 else 0.0
         y = super().advance(u, dt + extra)
         self._pending += [Ev(self.t, "sensor_fault", "temp_1", "no_data")] * self.events_per_advance
@@ -95,4 +98,16 @@ def test_field_events_are_capped_per_hour_and_counted(tmp_path):
     # 360 steps of 10 s, 2 events each, plus the start's advance: 722, 50 sent
     assert len(sup) == 1 and sup[0].detail["counts"] == {"sensor_fault": 722 - 50}
     assert gw.stats.field_events == 50 and gw.stats.field_events_suppressed == 672
+    ob.close()
+
+
+def test_undelivered_commands_are_not_continuity(tmp_path):
+    """A barn that takes no write for 10 minutes (a lost link): the controller still runs,
+    but those 60 steps did not control anything, and continuity says so."""
+    plant = BarnLike()
+    plant.dead = (600.0, 1200.0)
+    gw, ob = _gw(tmp_path, plant)
+    st = gw.run(hours=0.5, speed=1.0)
+    assert st.control_steps == 180 and st.commands_undelivered == 60
+    assert gw.steps.continuity()["executed"] == 120
     ob.close()

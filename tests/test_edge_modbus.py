@@ -123,11 +123,11 @@ def _edge(
 def _summary(out: str) -> dict[str, float]:
     m = re.search(
         r"(\d+) control steps \(continuity ([\d.]+) %\), (\d+) records.*barn at ([\d.]+)x: (\d+) Modbus requests"
-        r" \((\d+) failed\), (\d+) commands clipped to the equipment limits, mode (\w+)",
+        r" \((\d+) failed\), (\d+) commands undelivered, (\d+) commands clipped to the equipment limits, mode (\w+)",
         out,
     )
     assert m, out
-    keys = ("steps", "continuity", "records", "speed", "requests", "failed", "clipped", "mode")
+    keys = ("steps", "continuity", "records", "speed", "requests", "failed", "undelivered", "clipped", "mode")
     return {k: (v if k == "mode" else float(v)) for k, v in zip(keys, m.groups(), strict=True)}
 
 
@@ -149,7 +149,7 @@ def test_edge_curve_controller_drives_the_barn_over_modbus(barn, tmp_path):
     # 0.25 h of 10-s steps is 90 slots; the barn paces the edge, and a slot its clock passed
     # before the step could run is missed (a loaded CI machine): at most 5 % of them
     assert 86 <= s["steps"] <= 90, out
-    assert s["failed"] == 0 and s["clipped"] == 0 and s["mode"] == "remote", out
+    assert s["failed"] == 0 and s["undelivered"] == 0 and s["clipped"] == 0 and s["mode"] == "remote", out
 
     # the barn applied the edge's commands: remote mode, the heartbeat kept, and the outputs
     # it applies are the holding registers the edge wrote

@@ -105,7 +105,7 @@ def test_stopped_then_killed_barn_gives_nan_and_events_never_an_exception():
         plant = ModbusPlant(DESIGN, ModbusPlantConfig(port=barn.port, speed=speed, timeout_s=0.3, reconnect_s=0.2))
         for _ in range(20):
             y = plant.advance({"heater": 100.0}, 10.0)
-        assert not np.isnan(y.values[-1]).any()
+        assert not np.isnan(y.values[-1]).any() and plant.delivered
         barn.signal(signal.SIGSTOP)
         walls = []
         for _ in range(3):
@@ -128,6 +128,7 @@ def test_stopped_then_killed_barn_gives_nan_and_events_never_an_exception():
             t0 = plant.t
             y = plant.advance({"heater": 100.0}, 10.0)
             assert np.isnan(y.values).all() and plant.t == pytest.approx(t0 + 10.0)
+            assert not plant.delivered  # the gateway counts such a step as not executed
         lost = [e for e in plant.events() if e.kind == "comm_lost"]
         assert len(lost) == 2 and "127.0.0.1" in lost[-1].detail
         assert plant.event_count == len(plant.events())

@@ -252,9 +252,12 @@ def edge(
         ob.close()
     field_line = ""
     if field is not None:
+        lost = set(house.quality().values()) == {"comm"}
+        mode = "unreachable at the end" if lost else house.barn_mode
         field_line = (
             f"; barn at {speed:g}x: {house.requests} Modbus requests ({house.failures} failed),"
-            f" {house.clip_count} commands clipped to the equipment limits, mode {house.barn_mode},"
+            f" {st.commands_undelivered} commands undelivered,"
+            f" {house.clip_count} commands clipped to the equipment limits, mode {mode},"
             f" {st.field_events} field events ({st.field_events_suppressed} over the cap),"
             f" {st.steps_missed} slots missed"
         )

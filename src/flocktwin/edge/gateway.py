@@ -31,7 +31,9 @@ The controller runs on the plant clock's grid: step k advances the plant to
 ``advance`` at its first sample at or past the target, so chained intervals would stretch).
 An in-process plant is paced by the gateway on its clock (``speed``); a field plant
 (``plant_paced``: the Modbus client of a barn that keeps its own time) paces itself, and a
-slot its clock has passed before the step could run counts as missed. A plant that reports
+slot its clock has passed before the step could run counts as missed, and so does a step
+whose command the plant could not deliver (``delivered`` false: the barn did not answer
+the write). A plant that reports
 health events (``drain_events()``: a lost link, a sensor fault, a barn alarm) has them put
 into the outbox as ``FIELD_*`` events, at most ``field_events_per_hour`` of them an hour
 (the rest are counted in one ``FIELD_EVENTS_SUPPRESSED`` event at the hour's close).
@@ -129,6 +131,7 @@ class GatewayStats:
     field_events: int = 0  # plant health events put into the outbox
     field_events_suppressed: int = 0  # over the hourly cap: counted, not sent one by one
     steps_missed: int = 0  # slots a self-paced plant's clock passed before the step could run
+    commands_undelivered: int = 0  # steps whose command the field plant could not write
     reasons: list[str] = field(default_factory=list)
 
 
@@ -348,7 +351,10 @@ class EdgeGateway:
             t_start, now = self.clock.monotonic(), self.clock.now()
             ok = self.control_step(min(t0 + (k + 1) * self.interval, t_end) - self.plant.t)
             in_slot = self.plant_paced or t_start < base + (k + 1) * slot
-            self.steps.add(now, ok and in_slot)
+            # a field plant says whether the barn took the command (a dead link: it did not)
+            delivered = bool(getattr(self.plant, "delivered", True))
+            self.stats.commands_undelivered += int(not delivered)
+            self.steps.add(now, ok and in_slot and delivered)
             k += 1
         while k < n:  # a self-paced plant's clock ran past the end: the slots left were missed
             self.steps.add(self.clock.now(), False)

@@ -189,6 +189,7 @@ class ModbusPlant:
         self._hb_period = self.config.heartbeat_period_s
         self._t_written = -math.inf  # plant time of the last command/heartbeat write [s]
         self._cmd: dict[str, float] = {s.name: s.min for s in self.spec.inputs}
+        self._delivered = False
         self._hb = 0
         self._t = 0.0
         self._t0_local = self._clock.monotonic()
@@ -325,6 +326,12 @@ class ModbusPlant:
         return {0.0: "local", 1.0: "remote", 2.0: "fallback"}.get(self._barn_mode, f"{self._barn_mode:g}")
 
     @property
+    def delivered(self) -> bool:
+        """Whether the barn took the last ``advance``'s commands (every write answered
+        without an exception)."""
+        return self._delivered
+
+    @property
     def commands(self) -> dict[str, float]:
         """The commands last sent (after clipping). [units of the inputs]"""
         return dict(self._cmd)
@@ -387,10 +394,15 @@ class ModbusPlant:
         self._t_written = self._t if t_est is None else t_est
         self._hb = (self._hb + 1) % 65535
         values = {**self._cmd, "remote_mode": 1.0, "heartbeat": float(self._hb)}
+        ok = True
         for start, count in self._write_spans:
             words = self._words(start, count, values)
+            r = None
             if words is not None:
-                self._call(f"write holding {start}+{count}", self._client.write_registers, start, words)
+                r = self._call(f"write holding {start}+{count}", self._client.write_registers, start, words)
+            ok = ok and r is not None
+        if t_est is None:
+            self._delivered = ok
 
     def _words(self, start: int, count: int, values: Mapping[str, float]) -> list[int] | None:
         out: list[int] = []
