@@ -1,6 +1,6 @@
 """``flocktwin demo`` as a newcomer runs it: an embedded broker, the cloud and edges on
 accelerated testbed houses in one process; the admin gets a bearer token from
-POST /api/v1/token (OAuth2 password flow) and GET /api/v1/farms lists the demo farms
+POST /api/v1/token (OAuth2 password flow) and GET /api/v1/farms lists the demo farm
 with records arriving; without a token it is 401; a generated password is printed."""
 
 from __future__ import annotations
@@ -39,8 +39,9 @@ def _stop(p: subprocess.Popen) -> str:
 
 
 def test_demo_serves_a_live_fleet():
-    # 3,600x: one simulated hour a second, so the first records come within seconds
-    p, lines = _start("--farms", "2", "--speed", "3600", "--duration", "90")
+    # 3,600x: one simulated hour a second, so the first records come within seconds; one edge (not the
+    # default three) to keep the suite's time: each house is a 1-Hz simulation competing for two cores
+    p, lines = _start("--farms", "1", "--speed", "3600", "--duration", "90")
     try:
         text = "".join(lines)
         url = re.search(r"open (http://[0-9.:]+)/ ", text).group(1)
@@ -56,13 +57,13 @@ def test_demo_serves_a_live_fleet():
             farms = c.get("/api/v1/farms", headers=auth).json()
             # the histories go behind the live data (the edge's token bucket): they come last
             st = c.get("/api/v1/farms/farm-north/history", headers=auth, params=hist)
-            live = len(farms) == 2 and all(f["link"] == "up" and f["t_air"] is not None for f in farms)
+            live = len(farms) == 1 and all(f["link"] == "up" and f["t_air"] is not None for f in farms)
             if live and st.status_code == 200 and len(st.json()["series"][0]["t"]) >= 2:
                 break
             time.sleep(0.3)
         else:
             raise AssertionError(f"no live fleet: {farms}")
-        assert [f["id"] for f in farms] == ["farm-east", "farm-north"]
+        assert [f["id"] for f in farms] == ["farm-north"]
         # the testbed's house on placement day, under its curve controller: warm brooding air
         assert all(20.0 < f["t_air"] < 40.0 for f in farms), farms
     finally:

@@ -13,18 +13,17 @@ with the ``X-Flocktwin-CSRF`` header, which a cross-site form cannot send.
 
 from __future__ import annotations
 
-import datetime as dt
 from importlib import resources
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
-from jinja2 import Environment, PackageLoader, select_autoescape
 
 from flocktwin.cloud import alerts, farms, readings, twinview, views
 from flocktwin.cloud.api.deps import COOKIE, NotFoundError, Service, remote, user_of, visible_farm
 from flocktwin.cloud.auth import AuthError, Principal
 from flocktwin.cloud.svgchart import Band, Chart, Line, line_chart
+from flocktwin.cloud.templating import env as _env
 from flocktwin.cloud.twin_sync import TWIN_STREAM
 
 router = APIRouter(include_in_schema=False)
@@ -35,25 +34,6 @@ CHARTS = (
     ("co2", "co2_", "CO2", "ppm"),
     ("nh3", "nh3_", "NH3", "ppm"),
 )
-
-
-def _when(t: float | None) -> str:
-    if t is None:
-        return "–"
-    return dt.datetime.fromtimestamp(float(t), dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-
-
-def _num(v: Any, digits: int = 1) -> str:
-    if v is None:
-        return "–"
-    return f"{float(v):,.{digits}f}"
-
-
-_env = Environment(
-    loader=PackageLoader("flocktwin.cloud", "templates"), autoescape=select_autoescape(), auto_reload=False
-)
-_env.filters["when"] = _when
-_env.filters["num"] = _num
 
 
 def render(request: Request, name: str, code: int = 200, **ctx: Any) -> HTMLResponse:

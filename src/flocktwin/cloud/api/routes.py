@@ -336,6 +336,40 @@ def flock(svc: Service, who: User, farm: str, flock_id: int) -> dict[str, Any]:
         return views.flock_view(svc, conn, farm, _flock(conn, farm, flock_id), who)
 
 
+@router.get("/farms/{farm}/flocks/{flock_id}/welfare-report", tags=["reports"], response_model=None)
+def welfare_report(
+    svc: Service,
+    who: User,
+    farm: str,
+    flock_id: int,
+    fmt: Annotated[str, Query(alias="format", pattern="^(json|html|pdf)$")] = "json",
+) -> Any:
+    """The flock's welfare compliance report (EU 2007/43/EC) from the stored data alone:
+    ``format=json``, ``html`` or ``pdf`` (the same data give the same PDF bytes)."""
+    from fastapi.responses import HTMLResponse, Response
+
+    from flocktwin.cloud import report
+
+    visible_farm(svc, who, farm)
+    with svc.engine.connect() as conn:
+        fl = _flock(conn, farm, flock_id)
+        t1 = fl["ended_at"] if fl["ended_at"] is not None else readings.last_record_t(conn, farm)
+        stats = readings.hourly(conn, farm, t0=fl["placed_at"], t1=t1)
+        al = [a for a in alerts.list_alerts(conn, who, farm, None, 10_000)
+              if a["raised_at"] >= fl["placed_at"] and (t1 is None or a["raised_at"] <= t1)]  # fmt: skip
+        rep = report.build(farm, fl, farms.days(conn, flock_id), stats, al[::-1], svc.design(farm))
+    if fmt == "json":
+        return views.clean(rep)
+    data = report.pdf(rep)
+    if fmt == "pdf":
+        name = f"welfare-{farm}-flock-{flock_id}.pdf"
+        disposition = {"Content-Disposition": f'inline; filename="{name}"'}
+        return Response(data, media_type="application/pdf", headers=disposition)
+    from flocktwin.cloud.templating import render_string
+
+    return HTMLResponse(render_string("report.html", r=views.clean(rep), sha=report.sha256(data)))
+
+
 @router.put("/farms/{farm}/flocks/{flock_id}/days/{day}", tags=["flocks"])
 def put_day(
     svc: Service, who: User, farm: str, flock_id: int, day: int, body: S.DayIn, request: Request
