@@ -308,20 +308,18 @@ class EdgeOpcUaServer:
             qn = ua.QualifiedName(name, idx)
             if rng is None:  # no range: a plain data variable with its units
                 node = await parent.add_variable(nid, qn, math.nan, ua.VariantType.Double)
-                await node.add_property(
-                    ua.NodeId(f"House.{path}.EngineeringUnits", idx),
-                    ua.QualifiedName("EngineeringUnits", 0),
-                    eu_information(unit),
-                    datatype=ua.NodeId(ua.ObjectIds.EUInformation),
-                )
-            else:
-                node = (await instantiate(parent, analog, nodeid=nid, bname=qn, idx=idx))[0]
+            else:  # AnalogItemType with its mandatory EURange only (no empty optional ranges)
+                node = (await instantiate(parent, analog, nodeid=nid, bname=qn, idx=idx, instantiate_optional=False))[0]
                 dt = ua.DataValue(ua.Variant(ua.NodeId(ua.ObjectIds.Double)))
                 await node.write_attribute(ua.AttributeIds.DataType, dt)
-                eu = await node.get_child(ua.QualifiedName("EngineeringUnits", 0))
-                await eu.write_value(ua.Variant(eu_information(unit)))
                 er = await node.get_child(ua.QualifiedName("EURange", 0))
                 await er.write_value(ua.Variant(ua.Range(Low=float(rng[0]), High=float(rng[1]))))
+            await node.add_property(
+                ua.NodeId(f"House.{path}.EngineeringUnits", idx),
+                ua.QualifiedName("EngineeringUnits", 0),
+                eu_information(unit),
+                datatype=ua.NodeId(ua.ObjectIds.EUInformation),
+            )
             none_yet = ua.StatusCode(ua.StatusCodes.BadWaitingForInitialData)
             await node.write_value(ua.DataValue(ua.Variant(math.nan, ua.VariantType.Double), StatusCode=none_yet))
             self._nodes[path] = nid
