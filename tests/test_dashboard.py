@@ -18,8 +18,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from flocktwin.cloud import farms
 from flocktwin.cloud.auth import Role
-from test_cloud_support import backends, chromium, day_records, feed, make_service, store_url
+from test_cloud_support import DAY0, backends, chromium, day_records, feed, make_service, store_url
 
 PW = "dashboard-pw-1"
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -35,6 +36,7 @@ def served(tmp_path_factory):
         svc.ensure_admin(PW)
         with svc.tx() as conn:
             svc.create_user(conn, "mgr-b", PW, Role.MANAGER, ["farm-b"])
+            svc.flock_b = farms.create_flock(conn, "farm-b", DAY0 - 7 * 86400.0, 20000, "Ross 308", "flock b1")
         svc.start()
         yield svc
         svc.stop()
@@ -62,6 +64,10 @@ def test_pages_need_a_session_and_hide_other_tenants(served):
     # no asset from elsewhere: every src/href is on this server
     page = c.get("/farms/farm-b").text
     assert not re.search(r'(src|href)="(https?:)?//', page)
+    # the flock page: growth against the Ross objective, links to the welfare report
+    fl = c.get(f"/farms/farm-b/flocks/{served.flock_b}")
+    assert fl.status_code == 200 and 'data-signal="Ross objective"' in fl.text
+    assert "welfare-report?format=pdf" in fl.text
 
 
 def test_log_in_see_fleet_open_farm_read_chart_acknowledge(served, tmp_path):

@@ -306,9 +306,7 @@ def demo(
     _stop_on_sigterm()
     t0 = time.monotonic()
     try:
-        while (duration <= 0 or time.monotonic() - t0 < duration) and any(th.is_alive() for th in threads):
-            time.sleep(0.5)
-        while duration > 0 and time.monotonic() - t0 < duration:
+        while duration <= 0 or time.monotonic() - t0 < duration:  # serving on after the edges' --hours
             time.sleep(0.5)
     except KeyboardInterrupt:
         pass
