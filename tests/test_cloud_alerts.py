@@ -211,3 +211,44 @@ def test_a_failed_delivery_is_retried(tmp_path):
         assert a["id"] == aid and a["escalation_level"] == 0  # not moved: the next tick tries again
     finally:
         svc.stop()
+
+
+def test_felt_temperature_and_mortality_spike(tmp_path):
+    """Felt temperature: 27 degC air at day 21 (band 19.7-23.7 degC by the Ross target
+    +-2 K) is out of the band with the tunnel fans off, and inside it at 40 % tunnel
+    (40 % of 11 fans x 80 % of 13 m3/s over 42 m2 = 1.1 m/s: 3 K per m/s by the published
+    chill rule, times 1.5 for three-week birds); a day's deaths triple the week's median
+    and above 0.1 % raise a spike."""
+    from flocktwin import standards
+    from flocktwin.cloud import farms as farm_db
+
+    svc = make_service(str(tmp_path / "c.db"), escalation_tick_s=0)
+    try:
+        t, v = traces(3, nh3_peak=None)
+        for i in range(1, 7):
+            v[:, NAMES.index(f"temp_{i}")] = 27.0
+        v[3600:, NAMES.index("pos_fan_tunnel")] = 40.0  # hours 2 and 3 at 40 % tunnel
+        with svc.tx() as conn:
+            svc.register_farm("farm-t", conn=conn)
+            fid = farm_db.create_flock(conn, "farm-t", DAY0 - 21 * 86400.0, 25000, "Ross 308")
+        feed(svc, records_from("farm-t", t, v))
+        chill = float(standards.wind_chill(21.0 + 2 / 24, 0.4 * 11 * 0.8 * 13.0 / 42.0))
+        lo, hi = standards.welfare_band(svc.design("farm-t").welfare, 21.0 + 2 / 24)
+        assert lo + 0.5 <= 27.0 - chill <= hi - 0.5, (27.0 - chill, lo, hi)  # the test's premise
+        (felt,) = [a for a in _cloud_alerts(svc, "farm-t") if a["code"] == "FELT_T_OUT_OF_BAND"]
+        assert felt["raised_at"] == DAY0 + H and felt["cleared_at"] == DAY0 + 2 * H
+        assert "above the welfare band" in felt["title"]
+        # mortality: 10 a day for a week, then 40 (> 3 x 10 and > 25 = 0.1 % of 24,930)
+        with svc.tx() as conn:
+            for day in range(7):
+                farm_db.put_day(conn, fid, day, {"mortality": 10}, None, DAY0)
+            assert rules.mortality_spike(conn, "farm-t", farm_db.get_flock(conn, "farm-t", fid),
+                                         farm_db.days(conn, fid), 6) is None  # fmt: skip
+            farm_db.put_day(conn, fid, 7, {"mortality": 40}, None, DAY0)
+            fl, days = farm_db.get_flock(conn, "farm-t", fid), farm_db.days(conn, fid)
+            aid = rules.mortality_spike(conn, "farm-t", fl, days, 7)
+            assert aid is not None and rules.mortality_spike(conn, "farm-t", fl, days, 7) is None  # once
+        (spike,) = [a for a in _cloud_alerts(svc, "farm-t") if a["code"] == "MORTALITY_SPIKE"]
+        assert spike["raised_at"] == DAY0 - 21 * 86400.0 + 8 * 86400.0 and "40 birds" in spike["title"]
+    finally:
+        svc.stop()

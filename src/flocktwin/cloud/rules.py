@@ -12,7 +12,13 @@ Rules on the measurements (limits from the farm's blueprint, ``design.welfare``)
   outside the datasheet range, or the edge's ``FIELD_SENSOR_FAULT``; cleared by a good
   hour (or ``FIELD_SENSOR_RESTORED``);
 - ``LINK_DOWN`` (major): no record for more than ``link_alert_after_h`` hours on the
-  cloud's clock; cleared by the next record.
+  cloud's clock; cleared by the next record;
+- ``FELT_T_OUT_OF_BAND`` (major): an hour whose felt temperature (the house's mean air
+  temperature less the wind chill of the hour's mean tunnel air speed, ``standards.
+  wind_chill``) lies outside the welfare band for the flock's age; cleared by an hour
+  0.5 K inside the band;
+- ``MORTALITY_SPIKE`` (major): a day's dead and culled birds on the daily sheet above
+  both 0.1 % of the birds alive and three times the median of the seven days before.
 
 (A cloud override the edge refused is the edge's ``OVERRIDE_REJECTED`` event: see
 ``alerts.py``.) The measurement rules run when an hour's last record (its snapshot)
@@ -283,3 +289,67 @@ def link_down(conn: Connection, now: float, after_s: float) -> list[int]:
 
 def link_up(conn: Connection, farm: str, now: float) -> None:
     clear_alert(conn, farm, "LINK_DOWN", now)
+
+
+FELT_MARGIN_K = 0.5
+SPIKE_FRACTION = 0.001  # of the birds alive [-]
+SPIKE_FACTOR = 3.0  # times the median of the previous days [-]
+
+
+def felt_temperature(design: HouseDesign, signals: dict[str, Any], age_d: float) -> float | None:
+    """The hour's felt temperature: mean air temperature less the wind chill at the mean
+    tunnel air speed (fan capacity share x 80 % of free-air flow, over the cross-section). [°C]"""
+    from flocktwin.standards import wind_chill
+
+    ts = [float(s["mean"]) for k, s in signals.items() if k.startswith("temp_") and s.get("mean") is not None
+          and math.isfinite(float(s["mean"]))]  # fmt: skip
+    if not ts:
+        return None
+    tu = signals.get("pos_fan_tunnel", {}).get("mean")
+    share = 0.0 if tu is None or not math.isfinite(float(tu)) else max(float(tu), 0.0) / 100.0
+    fans = design.equipment.tunnel_fans
+    v = share * fans.count * 0.8 * fans.free_air_flow_m3_s / design.geometry.tunnel_cross_section_m2
+    return float(np.mean(ts)) - float(wind_chill(age_d, v))
+
+
+def felt_band(
+    conn: Connection, farm: str, design: HouseDesign, stats: dict[str, Any], age_d: float | None
+) -> int | None:
+    """FELT_T_OUT_OF_BAND from one hour's statistics (see the module docstring)."""
+    from flocktwin.standards import welfare_band
+
+    if age_d is None:
+        return None
+    felt = felt_temperature(design, stats["signals"], age_d)
+    if felt is None:
+        return None
+    lo, hi = welfare_band(design.welfare, age_d)
+    t = float(stats["t"])
+    if not lo <= felt <= hi:
+        side = "below" if felt < lo else "above"
+        return raise_alert(conn, farm, "FELT_T_OUT_OF_BAND", "FELT_T_OUT_OF_BAND", "major",
+                           f"felt temperature {felt:.1f} °C {side} the welfare band {lo:.1f}..{hi:.1f} °C for day"
+                           f" {age_d:.0f}", t, {"felt_c": felt, "band_c": [lo, hi], "age_d": age_d})  # fmt: skip
+    if lo + FELT_MARGIN_K <= felt <= hi - FELT_MARGIN_K:
+        clear_alert(conn, farm, "FELT_T_OUT_OF_BAND", t)
+    return None
+
+
+def mortality_spike(
+    conn: Connection, farm: str, flock: dict[str, Any], days: list[dict[str, Any]], day: int
+) -> int | None:
+    """MORTALITY_SPIKE for a day of the daily sheet (see the module docstring); raised at
+    the end of that day on the records' clock."""
+    by = {int(d["day"]): int(d["mortality"]) + int(d["culls"]) for d in days}
+    if day not in by:
+        return None
+    alive = int(flock["birds_placed"]) - sum(v for k, v in by.items() if k < day)
+    before = [by.get(k, 0) for k in range(max(day - 7, 0), day)]
+    base = float(np.median(before)) if before else 0.0
+    dead = by[day]
+    if dead > SPIKE_FRACTION * alive and dead > SPIKE_FACTOR * base:
+        return raise_alert(conn, farm, "MORTALITY_SPIKE", f"MORTALITY_SPIKE:{flock['id']}:{day}", "major",
+                           f"mortality spike on day {day}: {dead} birds ({100 * dead / max(alive, 1):.2f} %),"
+                           f" the week before's median {base:g}", float(flock["placed_at"]) + 86400.0 * (day + 1),
+                           {"day": day, "dead": dead, "median_before": base, "alive": alive})  # fmt: skip
+    return None

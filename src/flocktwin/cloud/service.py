@@ -270,7 +270,9 @@ class CloudService:
             plans.from_event(conn, farm, body)
             rules.edge_sensor_event(conn, farm, body)
         elif isinstance(msg, HourlyStats):
-            rules.sensor_faults(conn, farm, self.design(farm), msg.model_dump(mode="json"))
+            body = msg.model_dump(mode="json")
+            rules.sensor_faults(conn, farm, self.design(farm), body)
+            rules.felt_band(conn, farm, self.design(farm), body, self.age_days(conn, farm, msg.t))
         elif isinstance(msg, Snapshot) and msg.stream == "snapshot":
             # an hour's last record: its histories are in; the threshold rules run on them
             rules.evaluate_hour(conn, farm, self.design(farm), msg.t)

@@ -9,7 +9,7 @@ import sqlalchemy as sa
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.security import OAuth2PasswordRequestForm
 
-from flocktwin.cloud import alerts, auth, db, escalation, farms, plans, readings, twinview, views
+from flocktwin.cloud import alerts, auth, db, escalation, farms, plans, readings, rules, twinview, views
 from flocktwin.cloud.api import schemas as S
 from flocktwin.cloud.api.deps import NotFoundError, Service, User, remote, visible_farm
 from flocktwin.cloud.auth import AuthError, ForbiddenError, Role, audit
@@ -380,6 +380,7 @@ def put_day(
     with svc.tx() as conn:
         _flock(conn, farm, flock_id)
         farms.put_day(conn, flock_id, day, body.model_dump(), who.user_id, svc.clock.now())
+        rules.mortality_spike(conn, farm, _flock(conn, farm, flock_id), farms.days(conn, flock_id), day)
         audit(conn, svc.clock.now(), who, "flock.day", f"farm/{farm}/flock/{flock_id}/day/{day}", body.model_dump(),
               remote(request))  # fmt: skip
         return {"flock_id": flock_id, "day": day, **body.model_dump()}
