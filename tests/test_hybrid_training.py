@@ -148,3 +148,27 @@ def test_training_learns_a_known_model_error(p):
     x, u, w = x0s[-1], Us[-1, 0], Ws[-1, 0]
     phi = feature_rows(x[None], u[None], w[None], HEATER_KW, 0.0, np.zeros(K.N_CTX))[0]
     np.testing.assert_allclose(K.residual_channels(x, u, w, res.net.attach(p)), res.net.forward(phi), rtol=1e-10)
+
+
+def test_validation_split_takes_whole_days():
+    """One day in five is validation (days 4, 9, ...), whole days only, so no validation
+    window shares a day with a training window; a record shorter than five days falls back
+    to the last fifth in time."""
+    n = 10 * 24  # hourly windows over ten days
+    win = Hy.Windows(
+        np.zeros((n, T.NX)),
+        np.zeros((n, 1, T.NU)),
+        np.zeros((n, 1, T.NW)),
+        np.zeros((n, 1, T.NYG)),
+        np.zeros((n, K.N_CTX)),
+        np.arange(n) * 60,
+        {},
+    )
+    tr, va = Hy.validation_split(win)
+    days_va = set((win.origin[va] // 1440).tolist())
+    assert days_va == {4, 9}
+    assert not days_va & set((win.origin[tr] // 1440).tolist())
+    assert len(tr) + len(va) == n
+    short = win.subset(np.arange(48))
+    tr, va = Hy.validation_split(short)
+    assert len(va) == round(0.2 * 48) and va.min() > tr.max()
