@@ -168,6 +168,8 @@ def test_history_bad_input_is_a_clear_422(env):
         ({"start": DAY0 + 10, "end": DAY0}, "end > start"),
         ({"hours": 0}, "hours"),
         ({"start": "yesterday"}, "start"),
+        ({"start": "inf"}, "end > start"),
+        ({"resolution_s": "nan"}, "resolution_s"),
     ]
     for params, says in cases:
         r = get(env, "mgr-a", "/api/v1/farms/farm-a/history", params=params)
@@ -199,6 +201,7 @@ def test_alerts_exactly_once_and_audited_ack(env):
     assert post(env, "vet-a", f"/api/v1/alerts/{a['id']}/ack", json={}).status_code == 403
     assert post(env, "mgr-b", f"/api/v1/alerts/{a['id']}/ack", json={}).status_code == 404
     assert post(env, "mgr-a", "/api/v1/alerts/99999/ack", json={}).status_code == 404
+    assert post(env, "mgr-a", f"/api/v1/alerts/{10**30}/ack", json={}).status_code == 422  # not an overflow
     r = post(env, "mgr-a", f"/api/v1/alerts/{a['id']}/ack", json={"note": "fans checked"})
     assert r.status_code == 200
     got = r.json()

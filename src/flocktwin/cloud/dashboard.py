@@ -16,7 +16,7 @@ from __future__ import annotations
 from importlib import resources
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Request
+from fastapi import APIRouter, Form, Path, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from flocktwin.cloud import alerts, farms, readings, twinview, views
@@ -156,7 +156,9 @@ def farm_page(svc: Service, request: Request, farm: str) -> HTMLResponse:
 
 
 @router.get("/farms/{farm}/flocks/{flock_id}", response_class=HTMLResponse)
-def flock_page(svc: Service, request: Request, farm: str, flock_id: int) -> HTMLResponse:
+def flock_page(
+    svc: Service, request: Request, farm: str, flock_id: Annotated[int, Path(ge=1, le=2_147_483_647)]
+) -> HTMLResponse:
     who = page_user(request)
     try:
         visible_farm(svc, who, farm)

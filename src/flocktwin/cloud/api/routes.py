@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.security import OAuth2PasswordRequestForm
 
 from flocktwin.cloud import alerts, auth, db, escalation, farms, plans, readings, rules, twinview, views
@@ -18,6 +18,7 @@ from flocktwin.edge.protocol import SetpointPlan
 
 router = APIRouter()
 MAX_HOURS = 24 * 120
+Id = Annotated[int, Path(ge=1, le=2_147_483_647)]  # a 32-bit key: a larger one is a 422, not an overflow
 
 
 # ----------------------------------------------------------------------------- tokens
@@ -263,7 +264,7 @@ def list_alerts(
 
 
 @router.post("/alerts/{alert_id}/ack", response_model=S.AlertOut, tags=["alerts"])
-def ack_alert(svc: Service, who: User, alert_id: int, request: Request, body: S.AckIn | None = None) -> dict[str, Any]:
+def ack_alert(svc: Service, who: User, alert_id: Id, request: Request, body: S.AckIn | None = None) -> dict[str, Any]:
     """Acknowledge an alert (audited); the first acknowledgement stands, a second is 409-free
     and answers the alert as it is."""
     with svc.tx() as conn:
@@ -320,7 +321,7 @@ def create_flock(svc: Service, who: User, farm: str, body: S.FlockIn, request: R
         return farms.get_flock(conn, farm, fid)  # type: ignore[return-value]
 
 
-def _flock(conn: Any, farm: str, flock_id: int) -> dict[str, Any]:
+def _flock(conn: Any, farm: str, flock_id: Id) -> dict[str, Any]:
     fl = farms.get_flock(conn, farm, flock_id)
     if fl is None:
         raise NotFoundError(f"no flock {flock_id} on farm {farm!r}")
@@ -328,7 +329,7 @@ def _flock(conn: Any, farm: str, flock_id: int) -> dict[str, Any]:
 
 
 @router.get("/farms/{farm}/flocks/{flock_id}", tags=["flocks"])
-def flock(svc: Service, who: User, farm: str, flock_id: int) -> dict[str, Any]:
+def flock(svc: Service, who: User, farm: str, flock_id: Id) -> dict[str, Any]:
     """The flock's KPIs: growth against the Ross objective, FCR, mortality, welfare hours;
     energy by carrier and cost for the management roles."""
     visible_farm(svc, who, farm)
@@ -341,7 +342,7 @@ def welfare_report(
     svc: Service,
     who: User,
     farm: str,
-    flock_id: int,
+    flock_id: Id,
     fmt: Annotated[str, Query(alias="format", pattern="^(json|html|pdf)$")] = "json",
 ) -> Any:
     """The flock's welfare compliance report (EU 2007/43/EC) from the stored data alone:
@@ -372,7 +373,13 @@ def welfare_report(
 
 @router.put("/farms/{farm}/flocks/{flock_id}/days/{day}", tags=["flocks"])
 def put_day(
-    svc: Service, who: User, farm: str, flock_id: int, day: int, body: S.DayIn, request: Request
+    svc: Service,
+    who: User,
+    farm: str,
+    flock_id: Id,
+    day: Annotated[int, Path(ge=0, le=80)],
+    body: S.DayIn,
+    request: Request,
 ) -> dict[str, Any]:
     """One day of the flock's daily sheet (mortality, culls, feed, sample weight)."""
     visible_farm(svc, who, farm)
