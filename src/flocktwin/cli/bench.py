@@ -98,6 +98,6 @@ def bench_hybrid(
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """The hybrid twin's residual at the edge: inference and exact Jacobians per call (goal <= 20 us)."""
-    from flocktwin.twin.residual.bench import bench_hybrid_from as run
+    from flocktwin.bench_hybrid import bench_hybrid_from as run
 
     _emit(run(model=model, calls=calls), json_out, "hybrid residual benchmark (one core)")
