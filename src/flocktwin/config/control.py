@@ -101,12 +101,12 @@ class MpcConfig(_Strict):
         " off; measured in docs/mpc.md. [-]",
     )
     tunnel_heat_lockout_day: float = Field(
-        14.0,
+        60.0,
         ge=0,
         le=60,
-        description="From this flock age, in tunnel mode, stages whose tunnel fans run (>= 5 %) get no heat:"
-        " past brooding (an assumption: day 14, the end of the usual 10-14 day brooding period) heat blown"
-        " out by tunnel fans is waste; the house is warmed by running less air. 60 turns it off. [d]",
+        description="From this flock age, in tunnel mode, stages whose tunnel fans run (>= 5 %) get no heat"
+        " (heat blown out by tunnel fans; the house is warmed by running less air). 60 (the default) turns it"
+        " off: at 14 it cut July heat 16-24 % and cost 8-13 % but lost 1-2 points of TNZ (docs/mpc.md). [d]",
     )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(
