@@ -35,6 +35,9 @@ def simulate(
         Path | None, typer.Option(help="Output folder (default runs/<preset>-<controller>-s<seed>).")
     ] = None,
     control: Annotated[Path | None, typer.Option(help=CONTROL_HELP)] = None,
+    planner: Annotated[
+        bool, typer.Option(help="Run the cloud day-ahead planner at local midnight (the MPC; as flocktwin study).")
+    ] = False,
 ) -> None:
     """Run one flock cycle in closed loop and write timeseries.parquet, kpis.json and a plot."""
     from flocktwin.control import ControllerError, load_controller
@@ -71,7 +74,7 @@ def simulate(
     try:
         with _progress() as prog:
             task = prog.add_task("simulating", total=1.0)
-            res = run_closed_loop(cfg, ctl, progress=lambda f: prog.update(task, completed=f))
+            res = run_closed_loop(cfg, ctl, progress=lambda f: prog.update(task, completed=f), planner=planner)
             prog.update(task, completed=1.0)
     except (WeatherError, ControllerError) as exc:
         console.print(f"[red]error:[/red] {exc}")
