@@ -47,6 +47,13 @@ def barn(
     hours: Annotated[float | None, typer.Option(help="Hours to run (default: the whole scenario).")] = None,
     preset: Annotated[str, typer.Option(help="Preset of the house.")] = "default",
     config: Annotated[Path | None, typer.Option(help="TOML file of the house.")] = None,
+    max_lead: Annotated[
+        float | None,
+        typer.Option(
+            help="Co-simulation guard: in remote mode, hold the clock once it is this many barn seconds past"
+            " the last heartbeat (an accelerated barn beside a busy edge; off by default, as a real barn). [s]"
+        ),
+    ] = None,
 ) -> None:
     """A barn controller as a retrofit gateway meets one: a testbed house behind a Modbus
     TCP server, running its own curve controller, taking the edge's commands only while the
@@ -59,7 +66,7 @@ def barn(
     cfg = _config(preset, config, {})
     try:
         host, port = parse_listen(listen)
-        bc = BarnConfig(host=host, port=port, speed=speed, hours=hours)
+        bc = BarnConfig(host=host, port=port, speed=speed, hours=hours, max_lead_s=max_lead)
         _status, kpis = run(
             cfg, bc, on_ready=lambda h, p: console.print(f"barn: Modbus TCP on {h}:{p}, unit id 1"), linger_s=0.0
         )
@@ -67,7 +74,10 @@ def barn(
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from exc
     except ValidationError as exc:
-        bad = "; ".join(f"--{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        opt = {"max_lead_s": "max-lead", "port": "listen"}
+        bad = "; ".join(
+            f"--{opt.get(str(e['loc'][0]), str(e['loc'][0])) if e['loc'] else 'barn'}: {e['msg']}" for e in exc.errors()
+        )
         console.print(f"[red]error:[/red] {bad}")
         raise typer.Exit(2) from exc
     console.print(_kpi_table("barn KPIs (truth, scoring only)", kpis))
