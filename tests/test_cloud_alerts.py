@@ -252,3 +252,37 @@ def test_felt_temperature_and_mortality_spike(tmp_path):
         assert spike["raised_at"] == DAY0 - 21 * 86400.0 + 8 * 86400.0 and "40 birds" in spike["title"]
     finally:
         svc.stop()
+
+
+def test_a_rejected_override_is_an_alert_and_sets_the_plan(tmp_path):
+    """A plan the cloud's check let through but the edge refused (its OVERRIDE_REJECTED
+    event, priority 1) becomes an alert with the edge's reason, once, and the plan's
+    status; an accepted one sets its plan accepted and raises nothing."""
+    from flocktwin.cloud import plans
+    from flocktwin.edge.protocol import Event, SetpointPlan
+
+    svc = make_service(str(tmp_path / "c.db"), escalation_tick_s=0)
+    try:
+        with svc.tx() as conn:
+            svc.register_farm("farm-p", conn=conn)
+            for pid in ("plan-a", "plan-b"):
+                plan = SetpointPlan(farm="farm-p", plan_id=pid, t_start=DAY0, step_s=3600.0,
+                                    setpoints={"heater": [10.0]})  # fmt: skip
+                plans.store(conn, plan, None, DAY0, plans.SENT, "")
+        evs = [
+            Event(farm="farm-p", stream="events", seq=0, t=DAY0 + 5.0, priority=1, code="OVERRIDE_REJECTED",
+                  detail={"plan_id": "plan-a", "reason": "t_air_setpoint_c 35 outside the welfare band"}),
+            Event(farm="farm-p", stream="events", seq=1, t=DAY0 + 6.0, priority=2, code="OVERRIDE_ACCEPTED",
+                  detail={"plan_id": "plan-b", "override": False}),
+        ]  # fmt: skip
+        assert feed(svc, evs) == 2 and feed(svc, evs) == 0  # a replay changes nothing
+        svc.catch_up()  # nor does a restart's catch-up
+        (a,) = _cloud_alerts(svc, "farm-p")
+        assert a["code"] == "OVERRIDE_REJECTED" and a["raised_at"] == DAY0 + 5.0 and a["severity"] == "major"
+        assert "outside the welfare band" in a["title"]
+        with svc.engine.connect() as conn:
+            st = {p["id"]: (p["status"], p["reason"]) for p in plans.list_plans(conn, "farm-p")}
+        assert st["plan-a"] == ("rejected", "t_air_setpoint_c 35 outside the welfare band")
+        assert st["plan-b"] == ("accepted", "")
+    finally:
+        svc.stop()
