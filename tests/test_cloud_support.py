@@ -22,7 +22,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
-import pytest
 
 from flocktwin.clock import SimClock
 from flocktwin.edge.protocol import Snapshot, decode, encode
@@ -167,8 +166,3 @@ def chromium() -> str | None:
     if path is None and os.environ.get("CI"):
         raise RuntimeError("CI needs Debian's chromium (.ci/run installs it)")
     return path
-
-
-@pytest.fixture
-def _noop():  # pytest collects this module; it defines no tests
-    yield
