@@ -226,6 +226,21 @@ def test_client_browses_units_ranges_and_tracks_the_gateway(served):
     h2 = asyncio.run(_read_house(url))
     assert h2["Controller/PlantTimeS"]["value"] == 361.0
     assert h2["Sensors/temp_1"]["value"] == pytest.approx(20 + 361 / 600, abs=1e-12)
+    # the history: the values written, each at its plant time (the server writes only the
+    # latest of the views published while it was busy, so at least the two waited for)
+    hist = asyncio.run(_history(url, "Sensors", "temp_1"))
+    ts = [dv.SourceTimestamp.timestamp() - gw.epoch for dv in hist]
+    assert {61.0, 361.0} <= {round(t, 3) for t in ts}
+    for t, dv in zip(ts, hist, strict=True):
+        assert dv.Value.Value == pytest.approx(20 + t / 600, abs=1e-6)  # the ramp at that plant time
+
+
+async def _history(url: str, folder: str, name: str) -> list:
+    async with Client(url, timeout=5) as c:
+        idx = await c.get_namespace_index("urn:flocktwin:edge")
+        node = await c.nodes.objects.get_child([f"{idx}:House", f"{idx}:{folder}", f"{idx}:{name}"])
+        assert await node.read_attribute(ua.AttributeIds.Historizing)
+        return [dv for dv in await node.read_raw_history() if dv.StatusCode.is_good()]
 
 
 def test_override_requests_take_the_cloud_guard(served):

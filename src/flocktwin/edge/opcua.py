@@ -37,7 +37,12 @@ is answered ``BadOutOfRange`` (``BadInvalidArgument`` for an unknown input or a 
 duration) with the reason in ``LastOverrideResult``. ``RequestHardSync()`` queues a
 ``HardSyncRequest``: the gateway puts a snapshot into the outbox.
 
-Not here yet (issue 15): security policies and user roles, historizing, Alarms & Conditions.
+History: every sensor, actuator and twin variable is historized in memory (the last
+``history_count`` values written, 3600 by default; ``HistoryRead`` with the source
+timestamps, i.e. plant time).
+
+Not here yet (issue 15): security policies and user roles, history on disk, Alarms &
+Conditions.
 """
 
 from __future__ import annotations
@@ -79,6 +84,8 @@ UNECE = {
     "kg": ("KGM", "kilogram"),
     "-": ("C62", "one"),
 }
+#: source timestamp of a variable that has had no value yet
+NO_TIME = datetime(1970, 1, 1, tzinfo=UTC)
 #: the plant's quality of a measurement -> OPC UA status code name
 QUALITY_STATUS = {
     "good": "Good",
@@ -102,6 +109,9 @@ class OpcUaConfig(BaseModel):
     allow_overrides: bool = Field(False, description="Offer the RequestOverride method (no security yet).")
     override_max_s: float = Field(4 * 3600.0, gt=0, description="Longest override an operator may ask. [s]")
     start_timeout_s: float = Field(20.0, gt=0, description="Wall time allowed for the server to start. [s]")
+    history_count: int = Field(
+        3600, ge=0, le=1_000_000, description="Values kept in memory per sensor, actuator and twin state (0: none)."
+    )
 
     @field_validator("endpoint")
     @classmethod
@@ -276,6 +286,9 @@ class EdgeOpcUaServer:
             )
             self._ready.set()
             return
+        if self.config.history_count:
+            hist = [server.get_node(nid) for path, nid in self._nodes.items() if not path.startswith("Controller.")]
+            await server.historize_node_data_change(hist, period=None, count=self.config.history_count)
         self._server = server
         self._ready.set()
         try:
@@ -321,7 +334,9 @@ class EdgeOpcUaServer:
                 datatype=ua.NodeId(ua.ObjectIds.EUInformation),
             )
             none_yet = ua.StatusCode(ua.StatusCodes.BadWaitingForInitialData)
-            await node.write_value(ua.DataValue(ua.Variant(math.nan, ua.VariantType.Double), StatusCode=none_yet))
+            # a source timestamp even before the first sample (the history orders by it)
+            dv = ua.DataValue(ua.Variant(math.nan, ua.VariantType.Double), StatusCode=none_yet, SourceTimestamp=NO_TIME)
+            await node.write_value(dv)
             self._nodes[path] = nid
 
         sensors = await folder("Sensors")
