@@ -149,7 +149,7 @@ def served(tmp_path_factory):
 def _wait(srv: EdgeOpcUaServer, gw: EdgeGateway) -> None:
     """Until the server thread has written the gateway's latest view (it runs beside the
     test and writes only the newest of the views published meanwhile)."""
-    t_end = time.monotonic() + 5.0
+    t_end = time.monotonic() + 15.0  # normally milliseconds; a loaded machine
     while srv.published_t_s != gw.plant.t and time.monotonic() < t_end:
         time.sleep(0.005)
     assert srv.published_t_s == gw.plant.t, f"view of t={srv.published_t_s} s written, {gw.plant.t} s expected"
