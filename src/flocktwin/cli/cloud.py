@@ -357,3 +357,86 @@ def bench_ingest(
     finally:
         svc.stop()
     _emit(res, json_out, "cloud ingest")
+
+
+# ----------------------------------------------------------------------------- bench drift
+def _drift_run(days: float, fault: dict | None, seed: int) -> list[dict]:
+    """Hourly means of an accelerated testbed house under the curve controller (optionally
+    with one injected sensor fault), as the edge's hourly statistics carry them."""
+    import numpy as np
+
+    from flocktwin.config import load_preset
+    from flocktwin.control import load_controller
+    from flocktwin.control.base import controller_context
+    from flocktwin.testbed.house import make_house
+
+    cfg = load_preset("default", {"scenario": {"days": days}, "sensors": {"faults": [fault] if fault else []}})
+    house = make_house(cfg, seed)
+    ctl = load_controller("curve")
+    ctl.reset(controller_context(house.spec, house.design, None))
+    names = [s.name for s in house.spec.measurements]
+    y = house.advance({}, 1.0)
+    rows = []
+    while house.t < days * 86400.0 - 1e-6:
+        y = house.advance(ctl.step(house.t, y.latest()), 10.0)
+        rows.append(y.values)
+    v = np.vstack(rows)
+    stats = []
+    for k in range(v.shape[0] // 3600):
+        block = v[k * 3600 : (k + 1) * 3600]
+        with np.errstate(all="ignore"):
+            means = np.nanmean(block, axis=0)
+        stats.append({"t": 3600.0 * (k + 1), "signals": {n: {"mean": float(x)} for n, x in zip(names, means, strict=True)}})
+    return stats
+
+
+@bench_app.command("drift")
+def bench_drift(
+    runs: Annotated[int, typer.Option(min=1, max=50, help="Runs, each with one drifting temperature sensor.")] = 4,
+    days: Annotated[float, typer.Option(min=2.0, max=42.0, help="Simulated days per run.")] = 4.0,
+    seed: Annotated[int, typer.Option(help="First seed (the house, the sensor, the rate and the start).")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Sensor-drift detection (cloud/maintenance.py) on seeded injected drifts in the
+    testbed: per run one temperature sensor (temp_2..temp_5) drifts at 0.03-0.08 K/h from
+    36-60 h on; precision and recall over the sensors, detection delay, drift-rate error."""
+    import numpy as np
+
+    from flocktwin.cloud.maintenance import sensor_drift
+
+    rng = np.random.default_rng(seed)
+    tp = fp = 0
+    delays, errs, per = [], [], []
+    for r in range(runs):
+        sensor = f"temp_{int(rng.integers(2, 6))}"
+        rate = float(rng.uniform(0.03, 0.08))
+        start_h = float(rng.uniform(36.0, 60.0))
+        fault = {"channel": sensor, "kind": "drift", "start_h": start_h, "duration_h": 24.0 * days, "magnitude": rate}
+        found = sensor_drift(_drift_run(days, fault, seed + r), "temp_")
+        hit = [f for f in found if f.sensor == sensor]
+        tp += bool(hit)
+        fp += len(found) - len(hit)
+        row = {"seed": seed + r, "sensor": sensor, "rate_k_per_h": rate, "start_h": start_h,
+               "found": [f.sensor for f in found]}  # fmt: skip
+        if hit:
+            delays.append(hit[0].t_detect / 3600.0 - start_h)
+            errs.append(abs(hit[0].rate_per_h - rate) / rate)
+            row.update(delay_h=delays[-1], rate_estimate=hit[0].rate_per_h, offset_at_detection=hit[0].offset)
+        per.append(row)
+    res = {
+        "runs": runs,
+        "days": days,
+        "precision": tp / (tp + fp) if tp + fp else float("nan"),
+        "recall": tp / runs,
+        "false_alarms": fp,
+        "delay_h_median": float(np.median(delays)) if delays else float("nan"),
+        "delay_h_max": float(max(delays)) if delays else float("nan"),
+        "rate_error_pct_median": 100.0 * float(np.median(errs)) if errs else float("nan"),
+        "rate_error_pct_max": 100.0 * float(max(errs)) if errs else float("nan"),
+    }
+    if json_out:
+        import json
+
+        typer.echo(json.dumps({**res, "per_run": per}, indent=2))
+    else:
+        _emit(res, False, "sensor drift detection")
