@@ -17,7 +17,7 @@ from flocktwin.cli._app import (
 
 PLANT_HELP = (
     "The house: 'testbed' (in-process, paced by --speed) or modbus://HOST:PORT (a barn controller, e.g."
-    " `flocktwin barn`; its clock paces the edge, --speed must match the barn's)."
+    " `flocktwin barn`; its clock paces the edge, and --speed is measured from it when left out)."
 )
 
 
