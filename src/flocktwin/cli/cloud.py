@@ -386,7 +386,8 @@ def _drift_run(days: float, fault: dict | None, seed: int) -> list[dict]:
         block = v[k * 3600 : (k + 1) * 3600]
         with np.errstate(all="ignore"):
             means = np.nanmean(block, axis=0)
-        stats.append({"t": 3600.0 * (k + 1), "signals": {n: {"mean": float(x)} for n, x in zip(names, means, strict=True)}})
+        signals = {n: {"mean": float(x)} for n, x in zip(names, means, strict=True)}
+        stats.append({"t": 3600.0 * (k + 1), "signals": signals})
     return stats
 
 
