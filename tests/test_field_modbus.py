@@ -60,7 +60,12 @@ def test_plant_drives_barn_with_the_rbc_and_never_exceeds_the_equipment():
     (quantised) commands, the plant's samples carry the barn clock, and a request for more
     heat than the heaters have is clipped and counted at the edge, never sent."""
     speed = 600.0
-    with Barn(_cfg(), BarnConfig(port=0, speed=speed, heartbeat_timeout_s=45)).start() as barn:
+    # the co-simulation guard (30 s, under the 45-s watchdog) holds the barn clock for at most
+    # 1 s of wall time when this process stalls (a loaded machine: 45 barn s are 75 ms here
+    # at 600x, and a stall that long made the barn fall back); a plant that did not keep the
+    # heartbeat within its 60-s intervals would still let it run past the watchdog
+    guarded = BarnConfig(port=0, speed=speed, heartbeat_timeout_s=45, max_lead_s=30.0)
+    with Barn(_cfg(), guarded).start() as barn:
         plant = ModbusPlant(DESIGN, ModbusPlantConfig(port=barn.address[1], speed=speed))
         assert isinstance(plant, Plant)
         rbc = load_controller("rbc")
