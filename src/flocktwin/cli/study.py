@@ -481,11 +481,12 @@ def tune(
     lines = text_table(f"curve_aq thresholds, winter, seeds 1..{seeds} (means)", header, rows)
     c = res["choice"]
     if c is None:
-        lines.append("no grid point matches the MPC's welfare")
+        lines.append("no grid point")
     else:
+        why = "matches the MPC" if res["choice_rule"] == "match" else "none matches the MPC; nearest its welfare"
         lines.append(
             f"choice: CO2 {c['co2_threshold_ppm']:.0f} ppm, NH3 {c['nh3_threshold_ppm']:.0f} ppm"
-            f" (${c['energy_cost_usd']:,.0f})"
+            f" (${c['energy_cost_usd']:,.0f}; {why})"
         )
     lines.append(f"wrote {out / 'tune.json'}")
     for ln in wrap_lines(lines, 80):

@@ -20,12 +20,18 @@ from flocktwin.control.curve import CurveController
 
 CO2_SPAN_PPM = 500.0  # full side-wall capacity this far above the threshold [ppm]
 NH3_SPAN_PPM = 5.0  # [ppm]
+# Frozen from `flocktwin tune` (winter, seeds 1-3, docs/mpc.md): no grid point reaches the
+# MPC's welfare, so this is the one nearest it (fewest NH3 hours, then the best TNZ).
+CO2_THRESHOLD_PPM = 2750.0
+NH3_THRESHOLD_PPM = 14.0
 
 
 class CurveAQController(CurveController):
     """:class:`CurveController` with the CO2/NH3 minimum-ventilation override."""
 
-    def __init__(self, co2_threshold_ppm: float = 2500.0, nh3_threshold_ppm: float = 15.0, **kw: float) -> None:
+    def __init__(
+        self, co2_threshold_ppm: float = CO2_THRESHOLD_PPM, nh3_threshold_ppm: float = NH3_THRESHOLD_PPM, **kw: float
+    ) -> None:
         super().__init__(**kw)
         if not (0 < co2_threshold_ppm and 0 < nh3_threshold_ppm):
             raise ValueError("curve_aq: the CO2 and NH3 thresholds must be positive [ppm]")

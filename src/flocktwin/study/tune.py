@@ -43,6 +43,21 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: float(np.mean([r[k] for r in rows])) for k in KEYS}
 
 
+def choose(grid: list[dict], margin_h: float = 2.0) -> tuple[dict | None, str]:
+    """The frozen setting: the cheapest point that matches the MPC's welfare (rule "match");
+    when none does, the point nearest to it, welfare first (rule "closest_welfare"): among
+    the points within ``margin_h`` of the grid's fewest NH3 hours, the highest TNZ, then the
+    lowest cost."""
+    if not grid:
+        return None, "none"
+    matching = [g for g in grid if g["matches_mpc"]]
+    if matching:
+        return min(matching, key=lambda g: g["energy_cost_usd"]), "match"
+    least = min(g["nh3_hours_over_20ppm"] for g in grid)
+    near = [g for g in grid if g["nh3_hours_over_20ppm"] <= least + margin_h]
+    return max(near, key=lambda g: (g["time_in_tnz_pct"], -g["energy_cost_usd"])), "closest_welfare"
+
+
 def tune_curve_aq(
     cfg: HouseConfig,
     seeds: tuple[int, ...] = (1, 2, 3),
@@ -84,12 +99,12 @@ def tune_curve_aq(
             and m["time_in_tnz_pct"] >= mpc["time_in_tnz_pct"] - margin_pct
         )
         grid.append({"co2_threshold_ppm": c, "nh3_threshold_ppm": n, "matches_mpc": ok, **m})
-    matching = [g for g in grid if g["matches_mpc"]]
-    choice = min(matching, key=lambda g: g["energy_cost_usd"]) if matching else None
+    choice, rule = choose(grid, margin_h)
     return {
         "mpc": mpc,
         "grid": grid,
         "choice": choice,
+        "choice_rule": rule,
         "meta": {
             "seeds": list(seeds),
             "start": str(start),
