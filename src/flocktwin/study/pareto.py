@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from flocktwin.config.models import HouseConfig
+from flocktwin.control.curve_aq import CO2_THRESHOLD_PPM
 
 MPC_NH3_LIMITS_PPM = (12.0, 14.0, 16.0, 18.0, 20.0, 25.0)
 AQ_NH3_THRESHOLDS_PPM = (8.0, 11.0, 14.0, 17.0)  # the tuning grid (study/tune.py)
@@ -111,7 +112,7 @@ def pareto_sweep(
     days: float = 42.0,
     mpc_limits: tuple[float, ...] = MPC_NH3_LIMITS_PPM,
     aq_thresholds: tuple[float, ...] = AQ_NH3_THRESHOLDS_PPM,
-    aq_co2_threshold_ppm: float = 2500.0,
+    aq_co2_threshold_ppm: float = CO2_THRESHOLD_PPM,
     executor: Executor | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> ParetoResult:
