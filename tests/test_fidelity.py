@@ -236,19 +236,25 @@ def cycles():
     """Per season and seed (curve controller, default preset as drawn, seeds 1-2): the daily
     NH3 emission [g/bird/d] (divided by the birds placed, as in test_plausible_cycle) and the
     daily mean litter moisture [wet basis] for days 0-41."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(season, start, seed) for season, start in SEASONS.items() for seed in SEEDS]
+    # four independent 42-day cycles on two cores (deterministic per seed, so order-free)
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        rows = list(ex.map(_cycle, [start for _, start, _ in jobs], [seed for _, _, seed in jobs]))
+    return {(season, seed): r for (season, _, seed), r in zip(jobs, rows, strict=True)}
+
+
+def _cycle(start, seed):
     from flocktwin.control import load_controller
     from flocktwin.study.closed_loop import run_closed_loop
 
-    out = {}
-    for season, start in SEASONS.items():
-        for seed in SEEDS:
-            cfg = load_preset("default", {"scenario": {"start": start, "seed": seed}})
-            res = run_closed_loop(cfg, load_controller("curve"), seed=seed)
-            lg = res.house.oracle().log()
-            day = (lg.t_s // 86400).astype(int)
-            daily = lg.groupby(day)[["nh3_emission_g_s", "litter_mc_wb"]].mean().to_numpy()[:42]
-            out[season, seed] = {"rate": daily[:, 0] * 86400.0 / cfg.flock.birds_placed, "mc": daily[:, 1]}
-    return out
+    cfg = load_preset("default", {"scenario": {"start": start, "seed": seed}})
+    res = run_closed_loop(cfg, load_controller("curve"), seed=seed)
+    lg = res.house.oracle().log()
+    day = (lg.t_s // 86400).astype(int)
+    daily = lg.groupby(day)[["nh3_emission_g_s", "litter_mc_wb"]].mean().to_numpy()[:42]
+    return {"rate": daily[:, 0] * 86400.0 / cfg.flock.birds_placed, "mc": daily[:, 1]}
 
 
 @pytest.fixture(scope="module")

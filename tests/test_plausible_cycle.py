@@ -61,13 +61,35 @@ def test_nh3_per_bird_per_flock_published_range(jan_curve):
     assert 0.024 <= slope <= 0.040  # Wheeler: 0.024 (new litter) to 0.038 (built-up)
 
 
-def test_zones_form_a_gradient_in_tunnel_mode():
+def _tunnel_run() -> dict[str, float]:
+    """A July curve-controller month (seed 2): rows with the tunnel above half, and the mean
+    fan-end minus pad-end air temperature and CO2 over them."""
     cfg = load_preset("default", {"scenario": {"start": "2021-07-10", "days": 30}})
     res = run_closed_loop(cfg, load_controller("curve"), seed=2)
     ts = res.timeseries()
     tun = ts[ts["u_fan_tunnel"] > 50]
-    assert len(tun) > 100
+    return {
+        "rows": float(len(tun)),
+        "dt": float((tun["true_t_air_c_z6"] - tun["true_t_air_c_z1"]).mean()),
+        "dco2": float((tun["true_co2_ppm_z6"] - tun["true_co2_ppm_z1"]).mean()),
+        "water": float(res.kpis["cooling_water_m3"]),
+    }
+
+
+@pytest.fixture(scope="module", autouse=True)
+def tunnel_month():
+    """Started in a worker process when the module starts, so that it runs beside the
+    January fixtures on a second core."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=1) as ex:
+        yield ex.submit(_tunnel_run)
+
+
+def test_zones_form_a_gradient_in_tunnel_mode(tunnel_month):
+    r = tunnel_month.result()
+    assert r["rows"] > 100
     # air warms and gathers CO2/NH3 from the pad end to the fan end
-    assert (tun["true_t_air_c_z6"] - tun["true_t_air_c_z1"]).mean() > 0.5
-    assert (tun["true_co2_ppm_z6"] - tun["true_co2_ppm_z1"]).mean() > 20.0
-    assert res.kpis["cooling_water_m3"] > 0.0
+    assert r["dt"] > 0.5
+    assert r["dco2"] > 20.0
+    assert r["water"] > 0.0

@@ -78,16 +78,27 @@ def test_an_mpc_cycle_is_bit_identical_across_install_locations_and_compile_orde
     import flocktwin
 
     src = Path(flocktwin.__file__).resolve().parent
-    outs = []
+    runs = []
+    # the two installs run side by side (each compiles cold, on its own cache): the result
+    # cannot depend on it, and the suite's time halves on two cores
     for k, (where, order) in enumerate((("a", "mpc-first"), ("a-much-longer-install-path", "twin-first"))):
         root = tmp_path / where / "site"
         shutil.copytree(src, root / "flocktwin", ignore=shutil.ignore_patterns("__pycache__"))
         env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / f"numba{k}"), "PYTHONPATH": str(root)}
-        r = subprocess.run(
-            [sys.executable, "-c", _MPC_SCRIPT, order], env=env, capture_output=True, text=True, cwd=tmp_path
+        p = subprocess.Popen(
+            [sys.executable, "-c", _MPC_SCRIPT, order],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
         )
-        assert r.returncode == 0, r.stderr[-3000:]
-        path, result = r.stdout.strip().splitlines()[-2:]
+        runs.append((root, p))
+    outs = []
+    for root, p in runs:
+        stdout, stderr = p.communicate()
+        assert p.returncode == 0, stderr[-3000:]
+        path, result = stdout.strip().splitlines()[-2:]
         assert path.startswith(str(root)), path  # the copy ran, not the installed package
         outs.append(result)
     assert outs[0] == outs[1]
