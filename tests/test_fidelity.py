@@ -267,6 +267,7 @@ def _slope(r):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_nh3_slope_in_wheeler_range_in_both_seasons(season_rates):
     # Wheeler et al. (2006) Trans. ASABE 49(5):1495, 12 houses, built-up litter: farm slopes
     # 0.028, 0.034, 0.038 g bird-1 d-1 per day of age, 0.031 +- 0.001 overall; no seasonal
@@ -279,6 +280,7 @@ def test_nh3_slope_in_wheeler_range_in_both_seasons(season_rates):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.xfail(
     strict=True,
     reason="summer emits 1.37x the winter per bird placed (28.8 vs 21.1 g, mean of seeds 1-2), just above"
@@ -297,6 +299,7 @@ def test_nh3_emission_per_bird_similar_in_both_seasons(season_rates):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.xfail(
     strict=True,
     reason="January, seeds 1-2: the litter is at 10.3 and 10.9 % on day 7 (from 18.0 and 19.4 %; 7.0 and"

@@ -39,7 +39,7 @@ from flocktwin.field.modbus import ModbusPlant, ModbusPlantConfig
 from flocktwin.study.closed_loop import run_closed_loop
 from test_field_support import BarnProcess, edge_loop
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.heavy]
 
 SPEED = 3000.0
 #: KPI: (relative tolerance, absolute floor) -- see the module docstring for the reasons

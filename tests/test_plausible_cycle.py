@@ -7,7 +7,7 @@ from flocktwin.config import load_preset
 from flocktwin.control import load_controller
 from flocktwin.study.closed_loop import run_closed_loop
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.heavy]
 
 
 @pytest.fixture(scope="module")
