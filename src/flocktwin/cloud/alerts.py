@@ -73,26 +73,39 @@ def from_event(conn: Connection, farm: str, ev: dict[str, Any]) -> int | None:
         return None
     if code == "OVERRIDE_REJECTED" and detail.get("reason"):
         title = f"{title}: {detail['reason']}"
-    key = f"{ev['stream']}#{ev['seq']}"
-    ok = insert_ignore(
-        conn,
-        db.alerts,
-        {
-            "farm_id": farm,
-            "code": code,
-            "severity": severity,
-            "status": OPEN,
-            "title": title[:500],
-            "detail_json": json.dumps(detail, separators=(",", ":"), default=str),
-            "raised_at": t,
-            "source": "edge",
-            "source_key": key,
-        },
-    )
-    if not ok:
+    return insert_alert(conn, farm, code, severity, title, t, detail, "edge", f"{ev['stream']}#{ev['seq']}")
+
+
+def insert_alert(
+    conn: Connection,
+    farm: str,
+    code: str,
+    severity: str,
+    title: str,
+    t: float,
+    detail: dict[str, Any],
+    source: str,
+    source_key: str,
+    dedup_key: str | None = None,
+) -> int | None:
+    """Store an open alert once per (farm, source_key): its id, or None if it was there."""
+    row = {
+        "farm_id": farm,
+        "code": code,
+        "severity": severity,
+        "status": OPEN,
+        "title": title[:500],
+        "detail_json": json.dumps(detail, separators=(",", ":"), default=str),
+        "raised_at": t,
+        "source": source,
+        "source_key": source_key,
+    }
+    if dedup_key is not None:
+        row["dedup_key"] = dedup_key
+    if not insert_ignore(conn, db.alerts, row):
         return None
     return conn.execute(
-        sa.select(db.alerts.c.id).where(db.alerts.c.farm_id == farm, db.alerts.c.source_key == key)
+        sa.select(db.alerts.c.id).where(db.alerts.c.farm_id == farm, db.alerts.c.source_key == source_key)
     ).scalar_one()
 
 

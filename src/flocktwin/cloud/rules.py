@@ -32,7 +32,6 @@ clear times are the records' own (the moment the condition held), not the arriva
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -43,7 +42,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from flocktwin.cloud import db, readings
-from flocktwin.cloud.alerts import OPEN, insert_ignore
+from flocktwin.cloud.alerts import insert_alert
 from flocktwin.config.design import HouseDesign
 
 GRID_S = 60.0
@@ -94,28 +93,7 @@ def raise_alert(
     """A new alert unless one is active for ``dedup_key``; its id, or None."""
     if active(conn, farm, dedup_key) is not None:
         return None
-    key = f"rule:{dedup_key}@{t:.0f}"
-    ok = insert_ignore(
-        conn,
-        db.alerts,
-        {
-            "farm_id": farm,
-            "code": code,
-            "severity": severity,
-            "status": OPEN,
-            "title": title[:500],
-            "detail_json": json.dumps(detail, separators=(",", ":"), default=str),
-            "raised_at": t,
-            "source": source,
-            "source_key": key,
-            "dedup_key": dedup_key,
-        },
-    )
-    if not ok:
-        return None
-    return conn.execute(
-        sa.select(db.alerts.c.id).where(db.alerts.c.farm_id == farm, db.alerts.c.source_key == key)
-    ).scalar_one()
+    return insert_alert(conn, farm, code, severity, title, t, detail, source, f"rule:{dedup_key}@{t:.0f}", dedup_key)
 
 
 def clear_alert(conn: Connection, farm: str, dedup_key: str, t: float) -> bool:

@@ -26,25 +26,17 @@ from pathlib import Path
 import numpy as np
 
 from flocktwin.config.models import HouseConfig
-from flocktwin.control import load_controller
-from flocktwin.control.base import controller_context
 from flocktwin.study.hybrid import lag_context, make_windows, train_residual
-from flocktwin.testbed.house import make_house
-from flocktwin.testbed.weather_service import weather_service_for
+from flocktwin.study.shadow import batch_calibrate, record_stream
 from flocktwin.twin import layout as T
-from flocktwin.twin.calibration import Segment, fit, nominal_nh3_g_s, segment_start
-from flocktwin.twin.ekf import EKF
+from flocktwin.twin.calibration import Segment, nominal_nh3_g_s, segment_start
 from flocktwin.twin.model import h_batch, simulate
-from flocktwin.twin.observe import Observer, start_ekf
-from flocktwin.twin.params import nominal_params
 from flocktwin.twin.residual import ResidualNet, set_context
 
 log = logging.getLogger(__name__)
 
 VARIABLES = ("t_air", "rh", "co2", "nh3")
 HORIZONS_MIN = {"1h": 60, "6h": 360}
-FIT_NAMES = ("c_air", "c_struct", "g_out", "g_struct_air", "g_floor", "vent_eff", "latent")
-FIT_EXTRAS = ("tw_fraction", "met_multiplier", "nh3_factor")
 
 
 @dataclass
@@ -70,65 +62,28 @@ def record(
     context: tuple[np.ndarray, dict] | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> Recorded:
-    """Run the RBC for ``hours`` on a fresh flock and record the stream; run one 1-Hz EKF per
-    entry of ``ekf_params``. ``context``: (calibrated p, its extras) to refresh the held
-    context of every hybrid parameter vector each hour from the measured stream."""
-    ekf_params = ekf_params or {}
-    house = make_house(cfg, seed)
-    ctl = load_controller("rbc")
-    ctl.reset(controller_context(house.spec, house.design))
-    names = [s.name for s in house.spec.measurements]
-    ws = weather_service_for(house, seed)
-    obs = Observer.for_design(house.design, names, ws.pressure_pa)
-    n_min = int(hours * 60)
-    U = np.zeros((n_min, T.NU))
-    W = np.zeros((n_min, T.NW))
-    Y = np.zeros((n_min, T.NYG))
-    X = {k: np.zeros((n_min, T.NX)) for k in ekf_params}
-    ekfs: dict[str, EKF] = {}
-    params = {k: np.array(v, dtype=float) for k, v in ekf_params.items()}
+    """:func:`~flocktwin.study.shadow.record_stream` with one 1-Hz EKF per entry of
+    ``ekf_params``. ``context``: (calibrated p, its extras) to refresh the held context of
+    every hybrid parameter vector each hour from the measured stream."""
+    params = {k: np.array(v, dtype=float) for k, v in (ekf_params or {}).items()}
     birds = cfg.flock.birds_placed
-    y = house.advance({}, 1.0)
-    for k in range(n_min):
-        u = ctl.step(house.t, y.latest())
-        y = house.advance(u, 60.0)
-        Uk, Wk, Yk = obs.arrays(names, y.values, ws.irradiance(y.t))
-        U[k], W[k] = Uk.mean(axis=0), Wk.mean(axis=0)
-        for g in range(T.NYG):
-            Y[k, g] = np.nanmean(Yk[:, obs.groups == g])
-        for name, p in params.items():
-            if name not in ekfs:
-                ekfs[name] = start_ekf(obs, Yk, Wk, p, birds)
-            ekfs[name].run(Uk, Wk, Yk)
-            X[name][k] = ekfs[name].state
-        if context is not None and k % 60 == 0:
-            p_cal, extra = context
-            ctx = lag_context(U, W, Y, k, p_cal, extra, birds)
-            for p in params.values():
-                if p.shape[0] > T.NP:
-                    set_context(p, ctx[:4] if ctx[4] > 0 else None)
-        if progress is not None and k % 600 == 0:
-            progress(k / n_min)
-    logdf = house.oracle().log()
-    nz = cfg.geometry.n_zones
-    tr = np.column_stack(
-        [
-            logdf[[f"{b}_z{z + 1}" for z in range(nz)]].mean(axis=1).to_numpy()
-            for b in ("t_air_c", "rh_pct", "co2_ppm", "nh3_ppm")
-        ]
-    )
-    p_nom = nominal_params(house.design, ws.annual_mean_c, ws.pressure_pa)
-    return Recorded(U, W, Y, X, tr[:n_min], p_nom, float(obs.heater_kw))
+
+    def refresh(k: int, U: np.ndarray, W: np.ndarray, Y: np.ndarray) -> None:
+        if context is None or k % 60:
+            return
+        p_cal, extra = context
+        ctx = lag_context(U, W, Y, k, p_cal, extra, birds)
+        for p in params.values():
+            if p.shape[0] > T.NP:
+                set_context(p, ctx[:4] if ctx[4] > 0 else None)
+
+    st = record_stream(cfg, hours, seed, params, progress, refresh)
+    return Recorded(st.U, st.W, st.Y, st.X, st.truth, st.p_nom, float(st.obs.heater_kw))
 
 
 def calibrate(rec: Recorded) -> tuple[np.ndarray, dict[str, float]]:
-    """The batch calibration of ``flocktwin shadow`` on 6-h segments of a recorded flock."""
-    L = 360
-    segs = [
-        Segment(U=rec.U[s : s + L], W=rec.W[s : s + L], Y=rec.Y[s : s + L + 1], dt=60.0)
-        for s in range(0, rec.U.shape[0] - L - 1, L)
-    ]
-    cal = fit(segs, rec.p_nom, names=FIT_NAMES, extras=FIT_EXTRAS, bounds_factor=10.0, max_nfev=80)
+    """The batch calibration of ``flocktwin shadow`` on a recorded flock."""
+    cal, _ = batch_calibrate(rec.U, rec.W, rec.Y, rec.p_nom)
     return cal.p.copy(), dict(cal.extra)
 
 

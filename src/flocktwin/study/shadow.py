@@ -59,9 +59,34 @@ class FlockRecord:
     X_ekf: np.ndarray | None
 
 
-def record_flock(
-    cfg: HouseConfig, hours: float, seed: int, p_ekf: np.ndarray | None, progress: Callable[[float], None] | None
-) -> tuple[FlockRecord, np.ndarray, Observer]:
+@dataclass
+class Stream:
+    """The routine 1-min stream of one flock and what it was recorded with: inputs U,
+    disturbances W, measured group means Y (what the edge has), EKF states per parameter
+    set (name -> (n, NX)), the truth house means T, RH, CO2, NH3 (scoring only), the
+    blueprint's nominal parameters and the observer."""
+
+    U: np.ndarray
+    W: np.ndarray
+    Y: np.ndarray
+    X: dict[str, np.ndarray]
+    truth: np.ndarray
+    p_nom: np.ndarray
+    obs: Observer
+
+
+def record_stream(
+    cfg: HouseConfig,
+    hours: float,
+    seed: int,
+    ekf_params: dict[str, np.ndarray] | None = None,
+    progress: Callable[[float], None] | None = None,
+    on_minute: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
+) -> Stream:
+    """Run the reference RBC for ``hours`` on a fresh flock and record the stream, with one
+    1-Hz EKF per entry of ``ekf_params`` (the arrays are used as given, so ``on_minute`` may
+    update them). ``on_minute(k, U, W, Y)`` runs after minute k is recorded."""
+    ekf_params = ekf_params or {}
     house = make_house(cfg, seed)
     ctl = load_controller("rbc")
     ctl.reset(controller_context(house.spec, house.design))
@@ -73,9 +98,9 @@ def record_flock(
     U = np.zeros((n_min, T.NU))
     W = np.zeros((n_min, T.NW))
     Y = np.zeros((n_min, T.NYG))
-    X = np.zeros((n_min, T.NX)) if p_ekf is not None else None
+    X = {k: np.zeros((n_min, T.NX)) for k in ekf_params}
+    ekfs: dict[str, EKF] = {}
     y = house.advance({}, 1.0)
-    ekf: EKF | None = None
     for k in range(n_min):
         u = ctl.step(house.t, y.latest())
         y = house.advance(u, 60.0)
@@ -83,11 +108,13 @@ def record_flock(
         U[k], W[k] = Uk.mean(axis=0), Wk.mean(axis=0)
         for g in range(T.NYG):
             Y[k, g] = np.nanmean(Yk[:, obs.groups == g])
-        if p_ekf is not None and X is not None:
-            if ekf is None:
-                ekf = start_ekf(obs, Yk, Wk, p_ekf, cfg.flock.birds_placed)
-            ekf.run(Uk, Wk, Yk)
-            X[k] = ekf.state
+        for name, p in ekf_params.items():
+            if name not in ekfs:
+                ekfs[name] = start_ekf(obs, Yk, Wk, p, cfg.flock.birds_placed)
+            ekfs[name].run(Uk, Wk, Yk)
+            X[name][k] = ekfs[name].state
+        if on_minute is not None:
+            on_minute(k, U, W, Y)
         if progress is not None and k % 600 == 0:
             progress(k / n_min)
     logdf = house.oracle().log()
@@ -98,19 +125,33 @@ def record_flock(
             for b in ("t_air_c", "rh_pct", "co2_ppm", "nh3_ppm")
         ]
     )
-    truth = tr[1 : n_min + 1] if tr.shape[0] > n_min else tr
     # row k of U/W/Y covers minute k; truth row k is the mean over the same minute
-    truth = tr[:n_min]
     p_nom = nominal_params(house.design, ws.annual_mean_c, ws.pressure_pa)
-    return FlockRecord(U=U, W=W, Y=Y, truth=truth, X_ekf=X), p_nom, obs
+    return Stream(U, W, Y, X, tr[:n_min], p_nom, obs)
 
 
-def _segments(rec: FlockRecord, hours: int = 6, stride_h: int = 6) -> list[Segment]:
-    L = hours * 60
-    segs = []
-    for s in range(0, rec.U.shape[0] - L - 1, stride_h * 60):
-        segs.append(Segment(U=rec.U[s : s + L], W=rec.W[s : s + L], Y=rec.Y[s : s + L + 1], dt=60.0))
-    return segs
+def record_flock(
+    cfg: HouseConfig, hours: float, seed: int, p_ekf: np.ndarray | None, progress: Callable[[float], None] | None
+) -> tuple[FlockRecord, np.ndarray, Observer]:
+    """:func:`record_stream` with at most one EKF (on ``p_ekf``)."""
+    st = record_stream(cfg, hours, seed, {"ekf": p_ekf} if p_ekf is not None else None, progress)
+    rec = FlockRecord(U=st.U, W=st.W, Y=st.Y, truth=st.truth, X_ekf=st.X.get("ekf"))
+    return rec, st.p_nom, st.obs
+
+
+# the batch calibration's free parameters and extras (docs/twin.md, "Calibration")
+FIT_NAMES = ("c_air", "c_struct", "g_out", "g_struct_air", "g_floor", "vent_eff", "latent")
+FIT_EXTRAS = ("tw_fraction", "met_multiplier", "nh3_factor")
+
+
+def batch_calibrate(U: np.ndarray, W: np.ndarray, Y: np.ndarray, p_nom: np.ndarray):
+    """The batch calibration on consecutive 6-h segments of a recorded 1-min stream: the
+    :func:`~flocktwin.twin.calibration.fit` result and the number of segments."""
+    L = 360
+    segs = [
+        Segment(U=U[s : s + L], W=W[s : s + L], Y=Y[s : s + L + 1], dt=60.0) for s in range(0, U.shape[0] - L - 1, L)
+    ]
+    return fit(segs, p_nom, names=FIT_NAMES, extras=FIT_EXTRAS, bounds_factor=10.0, max_nfev=80), len(segs)
 
 
 def _forecast_weather(W: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -162,15 +203,7 @@ def run_shadow(
     cfg = cfg.model_copy(update={"asbuilt": house})
     cfg_a = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"seed": seed})})
     rec_a, p_nom, _ = record_flock(cfg_a, calib_hours, seed, None, prog("flock A (calibration data)"))
-    segs = _segments(rec_a)
-    cal = fit(
-        segs,
-        p_nom,
-        names=("c_air", "c_struct", "g_out", "g_struct_air", "g_floor", "vent_eff", "latent"),
-        extras=("tw_fraction", "met_multiplier", "nh3_factor"),
-        bounds_factor=10.0,
-        max_nfev=80,
-    )
+    cal, n_segs = batch_calibrate(rec_a.U, rec_a.W, rec_a.Y, p_nom)
     p_cal = cal.p.copy()
     start_b = cfg.scenario.start + dt.timedelta(days=cfg.flock.cycle_days + turnaround_days)
     cfg_b = cfg.model_copy(update={"scenario": cfg.scenario.model_copy(update={"start": start_b, "seed": seed + 1})})
@@ -240,7 +273,7 @@ def run_shadow(
         "nominal": {k: v for k, v in param_dict(p_nom).items()},
         "extra": cal.extra,
         "fit_rmse": cal.rmse,
-        "segments": len(segs),
+        "segments": n_segs,
         "nfev": cal.nfev,
     }
     report["meta"] = {

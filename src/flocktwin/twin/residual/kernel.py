@@ -299,27 +299,6 @@ ALL_COLS = np.arange(16, dtype=np.int64)  # every feature but the context
 
 
 @njit(cache=True)
-def residual_add_f(x, u, w, p, dx):
-    """dx += M z(φ): the residual's derivative correction."""
-    phi = np.empty(N_IN)
-    xi = np.empty(N_IN)
-    live = np.empty(N_IN)
-    a1 = np.empty(N_H)
-    h1 = np.empty(N_H)
-    h2 = np.empty(N_H)
-    z = np.empty(N_OUT)
-    M = np.empty((5, N_OUT))
-    features(x, u, w, p, phi)
-    mlp_forward(p, phi, xi, live, a1, h1, h2, z)
-    channel_basis(x, u, w, p, M)
-    for r in range(4):
-        acc = 0.0
-        for j in range(N_OUT):
-            acc += M[r, j] * z[j]
-        dx[ROWS[r]] += acc
-
-
-@njit(cache=True)
 def residual_channels(x, u, w, p):
     """The channels z (N_OUT,) at (x, u, w) (diagnostics, the physics penalty)."""
     phi = np.empty(N_IN)
@@ -332,6 +311,19 @@ def residual_channels(x, u, w, p):
     features(x, u, w, p, phi)
     mlp_forward(p, phi, xi, live, a1, h1, h2, z)
     return z
+
+
+@njit(cache=True)
+def residual_add_f(x, u, w, p, dx):
+    """dx += M z(φ): the residual's derivative correction."""
+    z = residual_channels(x, u, w, p)
+    M = np.empty((5, N_OUT))
+    channel_basis(x, u, w, p, M)
+    for r in range(4):
+        acc = 0.0
+        for j in range(N_OUT):
+            acc += M[r, j] * z[j]
+        dx[ROWS[r]] += acc
 
 
 @njit(cache=True)
