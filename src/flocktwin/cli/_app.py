@@ -30,9 +30,9 @@ def _config(preset: str, config: Path | None, overrides: dict[str, Any]) -> Hous
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from exc
     src = cfg.weather.source
-    if src not in ("greensboro", "synthetic") and not Path(src).is_file():
+    if src not in ("greensboro", "miami", "synthetic") and not Path(src).is_file():
         console.print(
-            f"[red]error:[/red] weather.source: no weather file at {src!r} (or use 'greensboro', 'synthetic')"
+            f"[red]error:[/red] weather.source: no weather file at {src!r} (or use 'greensboro', 'miami', 'synthetic')"
         )
         raise typer.Exit(2)
     return cfg

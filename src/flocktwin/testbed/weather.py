@@ -1,7 +1,8 @@
 """Weather for the testbed: real hourly TMY2/TMY3/EPW data through pvlib, or a seeded
 synthetic generator for tests.
 
-The default is the Greensboro NC TMY3 file that pvlib ships (USAF 723170). The file's
+The default is the Greensboro NC TMY3 file that pvlib ships (USAF 723170); ``miami`` is
+pvlib's Miami FL TMY2 file (WBAN 12839). The file's
 typical year is wrapped so that a cycle may start on any date, including one that runs
 past 31 December. Solar irradiance on the two roof slopes and the side walls comes from
 pvlib's solar position and isotropic-sky transposition.
@@ -79,10 +80,22 @@ class Weather:
         return pd.DataFrame(self.hourly, index=idx, columns=list(COLUMNS))
 
 
-def greensboro_path() -> Path:
+# named sources: typical-year files that pvlib ships in pvlib/data (NSRDB TMY3 / TMY2)
+PVLIB_TMY = {
+    "greensboro": "723170TYA.CSV",  # Greensboro NC, TMY3 USAF 723170
+    "miami": "12839.tm2",  # Miami FL, TMY2 WBAN 12839
+}
+
+
+def pvlib_tmy_path(name: str) -> Path:
+    """The typical-year file of the named source ``name`` (a key of :data:`PVLIB_TMY`)."""
     import pvlib
 
-    return Path(os.path.dirname(pvlib.__file__)) / "data" / "723170TYA.CSV"
+    return Path(os.path.dirname(pvlib.__file__)) / "data" / PVLIB_TMY[name]
+
+
+def greensboro_path() -> Path:
+    return pvlib_tmy_path("greensboro")
 
 
 def _read_any(path: Path) -> tuple[pd.DataFrame, dict]:
@@ -219,7 +232,7 @@ def load_weather(
         if rng is None:
             raise WeatherError("synthetic weather needs a seeded random generator")
         return synthetic_weather(cfg, geom, start, n_hours, rng)
-    path = greensboro_path() if cfg.source == "greensboro" else Path(cfg.source)
+    path = pvlib_tmy_path(cfg.source) if cfg.source in PVLIB_TMY else Path(cfg.source)
     data, meta = _read_any(path)
     data = data.iloc[:8760]
     lat, lon, tz = float(meta["latitude"]), float(meta["longitude"]), float(meta["TZ"])
