@@ -41,6 +41,7 @@ class CurveController(Controller):
         self.n_sw = max(eq.sidewall_fans.count, 1)
         self.q_sw = 0.8 * eq.sidewall_fans.free_air_flow_m3_s  # at ~20 Pa
         self.n_tu = max(eq.tunnel_fans.count, 1)
+        self.has_tunnel = eq.tunnel_fans.count > 0  # a cross-ventilated house stays on its side-wall fans
         self.q_tu = 0.8 * eq.tunnel_fans.free_air_flow_m3_s
         self.area = context.geometry.tunnel_cross_section_m2
         self.birds = context.flock.birds_placed
@@ -76,7 +77,7 @@ class CurveController(Controller):
         on = (t_s % self.timer_cycle_s) < (duty - n_cont) * self.timer_cycle_s
         n_min = n_cont + (1 if on else 0)
         # tunnel entry/exit on temperature
-        if not self.tunnel and temp > sp + 5.0 and self.fan_stage >= self.n_sw - 1:
+        if self.has_tunnel and not self.tunnel and temp > sp + 5.0 and self.fan_stage >= self.n_sw - 1:
             self.tunnel = True
             self.tunnel_stage = max(2, math.ceil(0.5 * self.n_tu))
         elif self.tunnel and temp < sp + 1.5:

@@ -6,7 +6,8 @@ Static lookup tables on the mean house temperature, as the paper describes them:
 increase to 100 %". The paper gives no hysteresis and no age dependence, and we add
 none: this baseline is kept as published. Where the paper is silent we fill in the
 least we must to run a real house: fan 1 always runs (minimum ventilation), and above
-29 °C the house goes to full tunnel with pads above 30 °C.
+29 °C the house goes to full tunnel with pads above 30 °C (a house without tunnel fans
+runs every side-wall fan with the inlets open instead).
 """
 
 from __future__ import annotations
@@ -24,11 +25,13 @@ class ReferenceRBC(Controller):
         self._fan_pct = 100.0 / 6.0
         self._heater_kw = 0.0
         self._temps: list[str] = []
+        self._tunnel = True
 
     def reset(self, context: ControllerContext) -> None:
         n = max(context.equipment.sidewall_fans.count, 1)
         self._fan_pct = 100.0 / n
         self._heater_kw = context.equipment.heaters.capacity_kw
+        self._tunnel = context.equipment.tunnel_fans.count > 0
         self._temps = [s.name for s in context.spec.measurements if s.name.startswith("temp_")]
 
     def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
@@ -57,6 +60,8 @@ class ReferenceRBC(Controller):
             return {"fan_sidewall": 2 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0, "pad": 0.0}
         if temp <= 29.0:
             return {"fan_sidewall": 3 * f1, "fan_tunnel": 0.0, "inlet": 50.0, "heater": 0.0, "pad": 0.0}
+        if not self._tunnel:
+            return {"fan_sidewall": 100.0, "fan_tunnel": 0.0, "inlet": 100.0, "heater": 0.0, "pad": 0.0}
         return {
             "fan_sidewall": 0.0,
             "fan_tunnel": 100.0,
