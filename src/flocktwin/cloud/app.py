@@ -36,6 +36,7 @@ def _wants_html(request: Request) -> bool:
 
 
 def create_app(svc: Any) -> FastAPI:
+    from flocktwin.cloud.aas.api import router as aas_router
     from flocktwin.cloud.api.routes import router
     from flocktwin.cloud.dashboard import router as dashboard
 
@@ -49,6 +50,7 @@ def create_app(svc: Any) -> FastAPI:
     app.state.service = svc
     app.include_router(router, prefix=API)
     app.include_router(dashboard)
+    app.include_router(aas_router, prefix="/api/v3.0")
 
     @app.exception_handler(AuthError)
     async def _auth(request: Request, exc: AuthError) -> JSONResponse:

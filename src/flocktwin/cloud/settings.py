@@ -55,6 +55,7 @@ class CloudSettings(BaseModel):
     smtp_port: int = Field(25, ge=1, le=65535)
     smtp_sender: str = Field("flocktwin@localhost", description="From: of escalation e-mail.")
     public_url: str = Field("", description="The dashboard's address as contacts reach it (links in notifications).")
+    aas_public_read: bool = Field(False, description="Anonymous reads of the AAS API (/api/v3.0): every farm's shell.")
 
     @field_validator("listen")
     @classmethod

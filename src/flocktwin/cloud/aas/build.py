@@ -348,7 +348,7 @@ def health_and_welfare(f: FarmFacts) -> model.Submodel:
     return _submodel(f, "HealthAndWelfare", elements, ids.sem("HealthAndWelfare"), ("1", "0"))
 
 
-def twin_configuration(f: FarmFacts) -> model.Submodel:
+def twin_configuration(f: FarmFacts, with_interfaces: bool = True) -> model.Submodel:
     """Model versions, the twin's calibrated parameters (θ) from its latest snapshot, the last
     update and the Asset Interfaces Description of the farm's endpoints."""
     s = "DigitalTwinConfiguration/"
@@ -373,7 +373,7 @@ def twin_configuration(f: FarmFacts) -> model.Submodel:
             [prop("ValidAt", utc(f.twin_t), ids.sem(s + "Theta/ValidAt"), vtype=dt.datetime), *theta],
             ids.sem(s + "Theta"),
         ),
-        asset_interfaces(f),
+        asset_interfaces(f) if with_interfaces else None,
     ]
     return _submodel(f, "DigitalTwinConfiguration", elements, ids.sem("DigitalTwinConfiguration"), ("1", "0"))
 
@@ -404,6 +404,15 @@ def concepts(f: FarmFacts) -> list[model.ConceptDescription]:
             )
         )
     return out
+
+
+DYNAMIC = ("DynamicOperationalData", "HealthAndWelfare", "DigitalTwinConfiguration")
+
+
+def dynamic_submodels(f: FarmFacts) -> list[model.Submodel]:
+    """The submodels whose values change with the records (DigitalTwinConfiguration without
+    its Asset Interfaces Description, which depends on the endpoints only)."""
+    return [dynamic_operational_data(f), health_and_welfare(f), twin_configuration(f, with_interfaces=False)]
 
 
 def build(f: FarmFacts, with_concepts: bool = True) -> FarmAas:
