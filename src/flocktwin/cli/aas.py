@@ -1,0 +1,84 @@
+"""``flocktwin aas``: the farms' Asset Administration Shells as files (export) and farms
+created from AASX packages (onboard). docs/aas.md."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flocktwin.cli._app import _config, app, console
+
+aas_app = typer.Typer(help="Asset Administration Shells (IEC 63278): export and onboarding.", no_args_is_help=True)
+app.add_typer(aas_app, name="aas")
+
+
+def _fail(msg: str) -> None:
+    console.print(f"[red]error:[/red] {msg}", soft_wrap=True, highlight=False)
+    raise typer.Exit(2)
+
+
+@aas_app.command("export")
+def export(
+    farm: Annotated[list[str], typer.Option("--farm", help="Farm id (repeat for several shells in one file).")],
+    out: Annotated[Path, typer.Option(help="Output file (.aasx, .json or .xml).")],
+    fmt: Annotated[
+        str | None, typer.Option("--format", help="aasx, json or xml [default: from --out's suffix, else aasx].")
+    ] = None,
+    store: Annotated[str, typer.Option(help="The cloud's store: SQLite path or postgresql://… URL.")] = (
+        "flocktwin-cloud.db"
+    ),
+    preset: Annotated[
+        str | None, typer.Option(help="Build from this blueprint preset instead of the store (no live values).")
+    ] = None,
+    cloud_url: Annotated[str, typer.Option(help="The cloud's address, for the history links.")] = (
+        "http://127.0.0.1:8080"
+    ),
+) -> None:
+    """Write each farm's shell with its six submodels (Identification, Documentation,
+    TechnicalData, DynamicOperationalData, HealthAndWelfare, DigitalTwinConfiguration), from
+    the cloud's store (no running service needed) or from a blueprint preset.
+
+    Exit codes: 0 written; 2 bad options, an unknown farm or store."""
+    from flocktwin.cloud.aas.package import FORMATS, PackageError, export_from_design, export_from_store
+
+    fmt = fmt or (out.suffix.lstrip(".").lower() if out.suffix.lstrip(".").lower() in FORMATS else "aasx")
+    if fmt not in FORMATS:
+        _fail(f"--format {fmt!r}: one of {', '.join(FORMATS)}")
+    if not out.parent.is_dir():
+        _fail(f"--out {str(out)!r}: no folder {str(out.parent)!r}")
+    try:
+        if preset is not None:
+            n = export_from_design(list(farm), _config(preset, None, {}).design_view(), out, fmt, cloud_url)  # type: ignore[arg-type]
+        else:
+            n = export_from_store(store, list(farm), out, fmt, cloud_url)  # type: ignore[arg-type]
+    except PackageError as exc:
+        _fail(str(exc))
+    console.print(f"aas: {n} shell(s) written to {out} ({fmt})", soft_wrap=True, highlight=False)
+
+
+@aas_app.command("onboard")
+def onboard(
+    package: Annotated[Path, typer.Argument(help="AASX package with a TechnicalData submodel per shell.")],
+    store: Annotated[str, typer.Option(help="The cloud's store: SQLite path or postgresql://… URL.")] = (
+        "flocktwin-cloud.db"
+    ),
+) -> None:
+    """Create (or update) the farms of an AASX package in the cloud's store: each shell's
+    TechnicalData becomes its farm's blueprint (the farm id: the specific asset id 'farmId'
+    or the nameplate's SerialNumber). A running cloud picks the farms up on its next start.
+
+    Exit codes: 0 onboarded; 2 a package or store that cannot be read."""
+    from flocktwin.cloud.aas.package import PackageError, onboard_into_store
+
+    try:
+        found = onboard_into_store(store, package)
+    except PackageError as exc:
+        _fail(str(exc))
+    for f in found:
+        console.print(
+            f"aas: farm {f.farm!r} ({f.name}) onboarded with the blueprint {f.design.name!r}",
+            soft_wrap=True,
+            highlight=False,
+        )
