@@ -74,3 +74,27 @@ def test_report_html_and_reproducible_pdf(served):
     assert hashlib.sha256(a.content).hexdigest() in html
     assert _get(served, "mgr-b", path).status_code == 404  # another tenant's flock
     assert _get(served, "admin", path, params={"format": "docx"}).status_code == 422
+
+
+def test_archived_report_is_listed_and_downloaded_as_made(served):
+    _, c, tok, fid = served
+    hdr = {"Authorization": f"Bearer {tok['admin']}"}
+    assert c.post(f"/api/v1/farms/farm-a/flocks/{fid}/reports", headers={"Authorization": f"Bearer {tok['vet-a']}"}
+                  ).status_code == 403  # fmt: skip  (read-only role)
+    made = c.post(f"/api/v1/farms/farm-a/flocks/{fid}/reports", headers=hdr)
+    assert made.status_code == 201
+    rid = made.json()["id"]
+    listed = _get(served, "vet-a", "/api/v1/reports").json()  # the vet reads the archive of their farm
+    row = next(r for r in listed if r["id"] == rid)
+    assert row["flock_id"] == fid and row["days"] == 1 and row["hours"] == 24 and row["created_by"] == "admin"
+    pdf = _get(served, "vet-a", f"/api/v1/reports/{rid}", params={"format": "pdf"})
+    assert pdf.content.startswith(b"%PDF") and hashlib.sha256(pdf.content).hexdigest() == row["sha256"]
+    # the archived PDF equals the one made on request from the same stored data
+    live = _get(served, "admin", f"/api/v1/farms/farm-a/flocks/{fid}/welfare-report", params={"format": "pdf"})
+    assert live.content == pdf.content
+    html = _get(served, "admin", f"/api/v1/reports/{rid}", params={"format": "html"}).text
+    assert "2007/43/EC" in html and row["sha256"] in html
+    assert _get(served, "mgr-b", f"/api/v1/reports/{rid}").status_code == 404  # another tenant's report
+    assert _get(served, "mgr-b", "/api/v1/reports").json() == []
+    audit = _get(served, "admin", "/api/v1/audit").json()
+    assert any(a["action"] == "report.archive" and a["target"] == f"report/{rid}" for a in audit)

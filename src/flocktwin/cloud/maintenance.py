@@ -136,3 +136,98 @@ def sensor_drift(
         if c is not None:
             out.append(c[0])
     return sorted(out, key=lambda f: f.t_detect)
+
+
+# ----------------------------------------------------------------------------- fan performance
+# The twin's ventilation multiplier (``theta_vent`` in the edge's hourly twin snapshot) is the
+# EKF's reading of the same thing, but with the blueprint's nominal parameters it shares the CO2
+# balance with the metabolic multiplier and is not identifiable on its own (it wanders 0.3-1.0
+# over a clean testbed run); the static pressure is. Fans in series with the house's openings:
+# the fan curve (datasheet: free-air flow, shut-off pressure, affinity laws for the trim fan)
+# gives what the fans should deliver at the measured pressure, the openings (inlets as
+# orifices, the tunnel curtain in series with the pads) what went through; their ratio is the
+# fans' delivered share of the datasheet, theta_fan.
+RHO_AIR = 1.2  # kg/m³
+
+
+@dataclass(frozen=True)
+class FanFinding:
+    t_detect: float  # the hour's end on the records' clock [s]
+    derate: float  # 1 - theta_fan now / theta_fan before [-]
+    theta_before: float  # theta_fan in the reference [-]
+    theta_now: float  # theta_fan over the last hold hours [-]
+    twin_theta_vent: float | None  # the edge twin's ventilation multiplier at detection, if sent [-]
+
+
+def fan_group_flow(frac: float, count: int, q0: float, dp_shut: float, min_speed: float, dp: float) -> float:
+    """Datasheet flow of a fan group at static pressure ``dp`` [Pa]: floor(frac x count) fans
+    at full speed on the linear curve Q0 (1 - dp/dp_shut), one trim fan at the remainder
+    speed s (flow ~ s, pressure ~ s²; stopped below ``min_speed``). [m³/s]"""
+    x = frac * count
+    n_full = math.floor(x + 1e-9)
+    s = x - n_full
+    q = n_full * q0 * max(0.0, 1.0 - dp / dp_shut)
+    if s >= min_speed and s > 0.0:
+        q += s * q0 * max(0.0, 1.0 - dp / (s * s * dp_shut))
+    return q
+
+
+def fan_theta(stats: list[dict[str, Any]], design: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(hour end times [s], theta_fan per hour [-]; NaN without fans running or pressure):
+    the flow through the openings at the hour's mean static pressure over the datasheet fan
+    flow at the hour's mean positions. The house's leakage is not in the blueprint and is
+    left out, so theta_fan reads low by the leakage's share; it is judged against itself."""
+    eq = design.equipment
+    sw, tu, inl, pads = eq.sidewall_fans, eq.tunnel_fans, eq.inlets, eq.pads
+    pad_k = pads.pressure_drop_pa / pads.design_face_velocity_m_s**2 if pads.area_m2 > 0 else 0.0
+    t = np.array([float(r["t"]) for r in stats])
+    th = np.full(t.size, np.nan)
+    for k, r in enumerate(stats):
+        g = {n: r["signals"].get(n, {}).get("mean") for n in ("static_pressure", "pos_fan_sidewall",
+                                                              "pos_fan_tunnel", "pos_inlet")}  # fmt: skip
+        if any(v is None or not math.isfinite(float(v)) for v in g.values()):
+            continue
+        dp = abs(float(g["static_pressure"]))
+        fsw, ftu, fin = (float(g[n]) / 100.0 for n in ("pos_fan_sidewall", "pos_fan_tunnel", "pos_inlet"))
+        q_fan = fan_group_flow(fsw, sw.count, sw.free_air_flow_m3_s, sw.shutoff_pressure_pa, sw.min_speed, dp)
+        q_fan += fan_group_flow(ftu, tu.count, tu.free_air_flow_m3_s, tu.shutoff_pressure_pa, tu.min_speed, dp)
+        k_open = fin * inl.count * inl.area_each_m2 * inl.discharge_coefficient * math.sqrt(2.0 / RHO_AIR)
+        a_tun = eq.tunnel_opening_m2 * min(1.0, 1.25 * ftu)
+        if a_tun > 0:
+            res = RHO_AIR / (2.0 * (0.6 * a_tun) ** 2) + (pad_k / pads.area_m2**2 if pads.area_m2 > 0 else 0.0)
+            k_open += 1.0 / math.sqrt(res)
+        if q_fan <= 0.5 or dp < 0.2 or k_open <= 0:  # fans off or too little pressure to read
+            continue
+        th[k] = k_open * math.sqrt(dp) / q_fan
+    return t, th
+
+
+def fan_derate(
+    stats: list[dict[str, Any]],
+    design: Any,
+    twin: list[dict[str, Any]] | None = None,
+    ref_h: int = 24,
+    hold_h: int = 3,
+    min_drop: float = 0.1,
+) -> FanFinding | None:
+    """The first hour at which theta_fan has been ``min_drop`` below its median over the
+    ``ref_h`` hours before the last ``hold_h`` for all of those ``hold_h`` hours (a lasting
+    loss, not a gust); the derate estimate from the medians. ``twin``: the edge's hourly twin
+    snapshots (``{"t", "state"}``), whose ``theta_vent`` is reported beside it."""
+    t, th = fan_theta(stats, design)
+    for k in range(ref_h + hold_h, t.size):
+        ref = th[k - hold_h - ref_h + 1 : k - hold_h + 1]
+        ref = ref[np.isfinite(ref)]
+        seg = th[k - hold_h + 1 : k + 1]
+        if ref.size < ref_h // 2 or not np.all(np.isfinite(seg)):
+            continue
+        before = float(np.median(ref))
+        if before > 0 and np.all(seg < (1.0 - min_drop) * before):
+            now = float(np.median(seg))
+            tv = None
+            if twin:
+                near = min(twin, key=lambda s: abs(float(s["t"]) - t[k]))
+                v = near["state"].get("theta_vent")
+                tv = None if v is None else float(v)
+            return FanFinding(float(t[k]), 1.0 - now / before, before, now, tv)
+    return None

@@ -125,10 +125,7 @@ def build(
         "density_note": (
             f"within {band:g} kg/m²" if band is not None else f"above {DENSITY_LIMITS[-1]:g} kg/m²: not allowed"
         ),
-        "alerts": [
-            {k: a.get(k) for k in ALERT_FIELDS}
-            for a in alerts
-        ],
+        "alerts": [{k: a.get(k) for k in ALERT_FIELDS} for a in alerts],
     }
 
 
@@ -175,3 +172,78 @@ def pdf(rep: dict[str, Any]) -> bytes:
 
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+# ----------------------------------------------------------------------------- the archive
+def archive(conn: Any, farm: str, rep: dict[str, Any], created_by: int | None, now: float) -> int:
+    """Store a built report (the ``reports`` table): its content (plain JSON values) in
+    ``params_json``, its PDF as the content with the PDF's SHA-256. The HTML is rendered from
+    the stored content on download, so both formats come from what was archived. Returns
+    the report's id."""
+    import json
+
+    import sqlalchemy as sa
+
+    from flocktwin.cloud import db
+
+    data = pdf(rep)
+    res = conn.execute(
+        sa.insert(db.reports).values(
+            farm_id=farm,
+            flock_id=rep["flock"]["id"],
+            kind="welfare",
+            status="ready",
+            created_by=created_by,
+            created_at=now,
+            params_json=json.dumps(rep, separators=(",", ":"), default=str),
+            content_type="application/pdf",
+            content=data,
+            sha256=sha256(data),
+        )
+    )
+    return int(res.inserted_primary_key[0])
+
+
+LIST_FIELDS = ("id", "farm_id", "flock_id", "kind", "status", "created_at", "sha256")
+
+
+def archived(conn: Any, farms: list[str] | None, limit: int = 200) -> list[dict[str, Any]]:
+    """The archived reports of ``farms`` (None: all), newest first, without their content;
+    each with the flock's name, its days and hours of data and who made it."""
+    import json
+
+    import sqlalchemy as sa
+
+    from flocktwin.cloud import db
+
+    r = db.reports.c
+    q = sa.select(db.reports, db.users.c.username.label("created_by_name")).outerjoin(
+        db.users, db.users.c.id == r.created_by
+    )
+    if farms is not None:
+        q = q.where(r.farm_id.in_(sorted(farms)))
+    out = []
+    for row in conn.execute(q.order_by(r.created_at.desc(), r.id.desc()).limit(limit)):
+        m = row._mapping
+        rep = json.loads(m["params_json"] or "{}")
+        d = {k: m[k] for k in LIST_FIELDS}
+        d.update(created_by=m["created_by_name"], flock_name=rep.get("flock", {}).get("name"),
+                 days=len(rep.get("days", [])), hours=rep.get("hours", 0),
+                 hours_over=rep.get("hours_over", {}))  # fmt: skip
+        out.append(d)
+    return out
+
+
+def load(conn: Any, report_id: int) -> tuple[dict[str, Any], dict[str, Any], bytes] | None:
+    """(the row without content, the report's content, the PDF bytes) or None."""
+    import json
+
+    import sqlalchemy as sa
+
+    from flocktwin.cloud import db
+
+    row = conn.execute(sa.select(db.reports).where(db.reports.c.id == report_id)).first()
+    if row is None:
+        return None
+    m = row._mapping
+    return {k: m[k] for k in LIST_FIELDS}, json.loads(m["params_json"] or "{}"), bytes(m["content"] or b"")

@@ -18,7 +18,12 @@ Rules on the measurements (limits from the farm's blueprint, ``design.welfare``)
   wind_chill``) lies outside the welfare band for the flock's age; cleared by an hour
   0.5 K inside the band;
 - ``MORTALITY_SPIKE`` (major): a day's dead and culled birds on the daily sheet above
-  both 0.1 % of the birds alive and three times the median of the seven days before.
+  both 0.1 % of the birds alive and three times the median of the seven days before;
+- the anomaly detectors (``anomaly.py``): ``NH3_RISE``, ``ACTIVITY_DROP`` (major) and
+  ``MORTALITY_ANOMALY`` (major), against the flock's own recent baseline;
+- maintenance (``maintenance.py``): ``SENSOR_DRIFT`` (minor, per sensor) and
+  ``FAN_DERATE`` (major), cleared by nothing but an acknowledgement and repair
+  (``GET /farms/{farm}/maintenance`` lists them).
 
 (A cloud override the edge refused is the edge's ``OVERRIDE_REJECTED`` event: see
 ``alerts.py``.) The measurement rules run when an hour's last record (its snapshot)
@@ -197,7 +202,7 @@ def evaluate_hour(conn: Connection, farm: str, design: HouseDesign, t_end: float
                 break
             clear_alert(conn, farm, key, tc)
             cur, after = None, tc
-    return new
+    return new + analytics_hour(conn, farm, design, t_end)
 
 
 def sensor_faults(conn: Connection, farm: str, design: HouseDesign, stats: dict[str, Any]) -> list[int]:
@@ -325,9 +330,89 @@ def mortality_spike(
     before = [by.get(k, 0) for k in range(max(day - 7, 0), day)]
     base = float(np.median(before)) if before else 0.0
     dead = by[day]
+    anomaly_ids = mortality_anomaly(conn, farm, flock, days)
     if dead > SPIKE_FRACTION * alive and dead > SPIKE_FACTOR * base:
         return raise_alert(conn, farm, "MORTALITY_SPIKE", f"MORTALITY_SPIKE:{flock['id']}:{day}", "major",
                            f"mortality spike on day {day}: {dead} birds ({100 * dead / max(alive, 1):.2f} %),"
                            f" the week before's median {base:g}", float(flock["placed_at"]) + 86400.0 * (day + 1),
                            {"day": day, "dead": dead, "median_before": base, "alive": alive})  # fmt: skip
-    return None
+    return anomaly_ids[0] if anomaly_ids else None
+
+
+# ----------------------------------------------------------------------------- analytics
+MAINTENANCE_CODES = ("SENSOR_DRIFT", "FAN_DERATE")
+ANALYTICS_HOURS = 72  # history the hourly analytics read [h]
+
+
+def mortality_anomaly(conn: Connection, farm: str, flock: dict[str, Any], days: list[dict[str, Any]]) -> list[int]:
+    """MORTALITY_ANOMALY over the flock's daily sheet (``anomaly.mortality_anomalies``)."""
+    from flocktwin.cloud.anomaly import DAY_S, mortality_anomalies
+
+    new = []
+    for f in mortality_anomalies(days, int(flock["birds_placed"])):
+        what = "one day's" if f.how == "day" else "a sustained"
+        aid = raise_alert(conn, farm, "MORTALITY_ANOMALY", f"MORTALITY_ANOMALY:{flock['id']}:{f.day}", "major",
+                          f"mortality on day {f.day}: {f.dead} birds against a baseline of {f.baseline:g}"
+                          f" ({what} rise, z {f.z:.1f})", float(flock["placed_at"]) + DAY_S * (f.day + 1),
+                          {"day": f.day, "dead": f.dead, "baseline": f.baseline, "z": f.z, "how": f.how})  # fmt: skip
+        if aid is not None:
+            new.append(aid)
+    return new
+
+
+def analytics_hour(conn: Connection, farm: str, design: HouseDesign, t_end: float) -> list[int]:
+    """The hourly analytics over the ``ANALYTICS_HOURS`` before ``t_end``: the anomaly
+    detectors' alerts and the maintenance findings (sensor drift, fan derate) as alerts.
+    Keyed on their raise times, so evaluating again raises nothing twice."""
+    from flocktwin.cloud.anomaly import AnomalyDetector
+    from flocktwin.cloud.maintenance import fan_derate, sensor_drift
+
+    stats = readings.bodies(conn, farm, stream="stats", t0=t_end - 3600.0 * ANALYTICS_HOURS, t1=t_end + 1.0)
+    stats = sorted(stats, key=lambda r: float(r["t"]))
+    if len(stats) < 30:
+        return []
+    new = climate_alerts(conn, farm, AnomalyDetector(design), stats)
+    for prefix in ("temp_", "rh_"):
+        for f in sensor_drift(stats, prefix):
+            aid = raise_alert(conn, farm, "SENSOR_DRIFT", f"SENSOR_DRIFT:{f.sensor}", "minor",
+                              f"sensor {f.sensor} drifting {f.rate_per_h:+.3f}/h (offset {f.offset:+.2f} now):"
+                              " calibration due", f.t_detect,
+                              {"sensor": f.sensor, "rate_per_h": f.rate_per_h, "offset": f.offset,
+                               "threshold": f.threshold, "calibration_due_t": f.calibration_due_t})  # fmt: skip
+            if aid is not None:
+                new.append(aid)
+    twin = readings.bodies(conn, farm, stream="twin", t0=t_end - 3600.0 * ANALYTICS_HOURS, t1=t_end + 1.0)
+    fd = fan_derate(stats, design, twin)
+    if fd is not None:
+        aid = raise_alert(conn, farm, "FAN_DERATE", "FAN_DERATE", "major",
+                          f"fans delivering {100 * fd.derate:.0f} % less than before against the datasheet",
+                          fd.t_detect, {"derate": fd.derate, "theta_before": fd.theta_before,
+                                        "theta_now": fd.theta_now, "twin_theta_vent": fd.twin_theta_vent})  # fmt: skip
+        if aid is not None:
+            new.append(aid)
+    return new
+
+
+def climate_alerts(conn: Connection, farm: str, det: Any, stats: list[dict[str, Any]]) -> list[int]:
+    """Alerts of the climate detectors (``det``: an ``anomaly.AnomalyDetector``) over
+    ``stats`` (a farm's hourly records, oldest first), run once an hour: an episode raised
+    in the last hour raises its alert (one active per code and farm); the alert clears once
+    no episode is on at the last hour. The ids of the alerts raised."""
+    from flocktwin.cloud.anomaly import TITLES
+
+    if not stats:
+        return []
+    t_end = float(stats[-1]["t"])
+    new = []
+    for code, eps in det.climate(stats).items():
+        sev, title = TITLES[code]
+        for ep in eps:
+            if ep.t_raise >= t_end - 3600.0 + 1.0:
+                detail = {"onset": ep.t_onset, "peak_z": ep.peak_z, "change": ep.change, "detector": "cusum"}
+                aid = raise_alert(conn, farm, code, code, sev, title, ep.t_raise, detail)
+                if aid is not None:
+                    new.append(aid)
+        if active(conn, farm, code) is not None and not any(ep.t_clear is None for ep in eps):
+            ends = [ep.t_clear for ep in eps if ep.t_clear is not None]
+            clear_alert(conn, farm, code, max(ends) if ends else t_end)
+    return new

@@ -458,3 +458,11 @@ def scenario(svc: Service, who: User, farm: str, body: S.ScenarioIn) -> dict[str
 
 
 __all__ = ["ForbiddenError", "router"]
+
+
+# the maintenance findings and the report archive (their own modules)
+from flocktwin.cloud.api import maintenance as _maintenance  # noqa: E402
+from flocktwin.cloud.api import reports as _reports  # noqa: E402
+
+router.include_router(_maintenance.router)
+router.include_router(_reports.router)
