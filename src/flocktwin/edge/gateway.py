@@ -23,8 +23,9 @@ Cloud messages are handled between control steps, in the gateway's thread:
   the MPC's reference;
 - a ``HardSyncRequest`` is answered with a full snapshot of the edge twin (or of the
   latest measurements when the controller has no twin);
-- a ``ParameterUpdate`` is acknowledged with an event and not applied (model updates go
-  through commissioning, not the link).
+- a ``ParameterUpdate`` offering a residual version goes to ``edge/model_update.py``,
+  which activates it only if it beats the active model on the last hours' data (events
+  ``RESIDUAL_*``); named physics parameters are acknowledged and not applied.
 
 The controller runs on the plant clock's grid: step k advances the plant to
 ``t0 + (k+1) * interval``, not "interval after the last ``t``" (a field plant ends an
@@ -63,6 +64,7 @@ from flocktwin.config.design import HouseDesign
 from flocktwin.control.base import controller_context
 from flocktwin.control.plan import Plan
 from flocktwin.edge.live import LiveReporter
+from flocktwin.edge.model_update import ModelUpdater
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.policy import (
     TEMPERATURE_KEY,
@@ -304,6 +306,8 @@ class EdgeGateway:
         self._field_hour = 0  # field events put into the outbox this hour
         self._field_suppressed: dict[str, int] = {}
         self._hmi_next = -math.inf
+        all_names = [s.name for s in plant.spec.measurements]
+        self.models = ModelUpdater(controller, all_names, weather, self._event, lambda: self.epoch + self.plant.t)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -573,6 +577,7 @@ class EdgeGateway:
             self._put(stream, prio, kind, build)
         if getattr(self.ctl, "ekf", None) is not None and span >= 3600.0 - self.interval:
             self._twin_record(float(t[-1]), full)
+        self.models.on_hour(t, full)
         if self._field_suppressed:
             sup = dict(self._field_suppressed)
             self._event("FIELD_EVENTS_SUPPRESSED", 2, {"counts": sup, "cap_per_hour": self.cfg.field_events_per_hour})
@@ -667,7 +672,7 @@ class EdgeGateway:
         elif isinstance(msg, HardSyncRequest):
             self._hard_sync(msg)
         elif isinstance(msg, ParameterUpdate):
-            self._event("PARAMETER_UPDATE_NOT_APPLIED", 3, {"update_id": msg.update_id, "reason": "commissioning only"})
+            self.models.on_update(msg)
         else:
             log.warning("edge %s: ignored %s from the transport", self.farm, type(msg).__name__)
 

@@ -21,7 +21,7 @@ import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any
+from typing import Any, Literal
 
 import cbor2
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -106,9 +106,19 @@ class SetpointPlan(_Msg):
 
 
 class ParameterUpdate(_Msg):
+    """Cloud to edge. ``action='offer'`` with ``version``, ``sha256`` and ``weights`` (the
+    model registry's ``.npz`` file, whose SHA-256 is ``sha256``): a residual version the
+    edge evaluates and activates only if it beats its active one (edge/model_update.py);
+    ``action='rollback'``: return to the previous version. ``parameters`` (named physics
+    parameters) are not applied by the edge."""
+
     farm: str
     update_id: str
-    parameters: dict[str, float]
+    parameters: dict[str, float] = Field(default_factory=dict)
+    action: Literal["offer", "rollback"] = "offer"
+    version: int | None = Field(None, ge=1)
+    sha256: str | None = Field(None, pattern="^[0-9a-f]{64}$")
+    weights: bytes | None = Field(None, max_length=1024 * 1024)
 
 
 class HardSyncRequest(_Msg):

@@ -12,6 +12,7 @@ library at the edge.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 from dataclasses import asdict, dataclass, field
@@ -81,9 +82,30 @@ class ModelRegistry:
             raise ValueError(f"residual version {version}: {path} does not match its SHA-256 in the index")
         return ResidualNet.load(path)
 
+    def file_bytes(self, version: int) -> tuple[bytes, str]:
+        """The stored ``.npz`` of ``version`` and its SHA-256 (what a ``ParameterUpdate``
+        carries); refuses a file that does not match the index."""
+        rec = next((v for v in self.versions() if v.version == version), None)
+        if rec is None:
+            raise KeyError(f"no residual version {version} in {self.root}")
+        data = (self.root / rec.file).read_bytes()
+        if hashlib.sha256(data).hexdigest() != rec.sha256:
+            raise ValueError(f"residual version {version}: {rec.file} does not match its SHA-256 in the index")
+        return data, rec.sha256
+
     def latest(self) -> ModelVersion | None:
         vs = self.versions()
         return vs[-1] if vs else None
+
+
+def net_from_bytes(data: bytes) -> ResidualNet:
+    """A network from the bytes of its ``.npz`` (as :meth:`ResidualNet.load`; no pickles)."""
+    with np.load(io.BytesIO(data), allow_pickle=False) as d:
+        head = json.loads(str(d["header"]))
+        arrays = {k: d[k] for k in d.files if k != "header"}
+    return ResidualNet(
+        **arrays, heater_kw=head["heater_kw"], tod0=head["tod0"], clip=head["clip"], meta=head.get("meta", {})
+    )
 
 
 def recent_loss(
