@@ -42,6 +42,7 @@ def broker(tmp_path):
     conf = conf.replace("listener 1883 127.0.0.1", f"listener {port} 127.0.0.1").replace(
         "persistence true", "persistence false"
     )
+    conf = conf.split("\nlistener 8883")[0]  # the TLS listener is tests/test_tls_broker.py's
     import getpass
 
     # mosquitto started as root drops to user 'mosquitto', which cannot read pytest's tmp dir

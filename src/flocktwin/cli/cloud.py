@@ -58,7 +58,13 @@ def start_service(settings, admin_pw: str | None, listen_given: bool, default_de
 
 @app.command()
 def cloud(
-    broker: Annotated[str, typer.Option(help="MQTT broker HOST:PORT.")] = "127.0.0.1:1883",
+    broker: Annotated[
+        str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
+    ] = "127.0.0.1:1883",
+    ca_file: Annotated[
+        Path | None,
+        typer.Option(help="CA certificate (PEM) that signed the mqtts:// broker's; default: the system's trust store."),
+    ] = None,
     store: Annotated[str, typer.Option(help="SQLite path or postgresql://… URL.")] = "flocktwin-cloud.db",
     listen: Annotated[
         str | None, typer.Option(help=f"HTTP HOST:PORT of the API and dashboard [default: {DEFAULT_LISTEN}].")
@@ -105,6 +111,7 @@ def cloud(
             {
                 "store": store,
                 "broker": broker,
+                "mqtt_ca_file": None if ca_file is None else str(ca_file),
                 "listen": listen if listen is not None else (None if config else DEFAULT_LISTEN),
                 "mqtt_username": username,
                 "mqtt_password": password,
@@ -118,6 +125,9 @@ def cloud(
     house_design = _config(settings.design, None, {}).design_view()
     host, port = settings.broker_hostport  # type: ignore[misc]
     emb = None
+    if embedded_broker and settings.broker_address.tls:
+        console.print("[red]error:[/red] --embedded-broker has no TLS listener: give it HOST:PORT", soft_wrap=True)
+        raise typer.Exit(2)
     if embedded_broker:
         from flocktwin.cloud.broker import EmbeddedBroker, PortInUseError
 

@@ -9,7 +9,6 @@ import typer
 
 from flocktwin.cli._app import (
     _config,
-    _hostport,
     _stop_on_sigterm,
     app,
     console,
@@ -125,7 +124,13 @@ def edge(
             " farm's topics on it; see docs/edge-cloud.md)."
         ),
     ] = "farm-1",
-    broker: Annotated[str, typer.Option(help="MQTT broker HOST:PORT.")] = "127.0.0.1:1883",
+    broker: Annotated[
+        str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
+    ] = "127.0.0.1:1883",
+    ca_file: Annotated[
+        Path | None,
+        typer.Option(help="CA certificate (PEM) that signed the mqtts:// broker's; default: the system's trust store."),
+    ] = None,
     outbox: Annotated[
         Path, typer.Option(help="Durable outbox (SQLite); the Sparkplug bdSeq is kept beside it.")
     ] = Path("edge-outbox.db"),
@@ -176,10 +181,20 @@ def edge(
     from flocktwin.clock import SystemClock
     from flocktwin.control import ControllerError, load_controller
     from flocktwin.edge.gateway import EdgeGateway
-    from flocktwin.edge.mqtt import MqttTransport
+    from flocktwin.edge.mqtt import MqttTransport, TlsError, parse_broker, tls_context
     from flocktwin.edge.outbox import Outbox
 
-    host, port = _hostport(broker)
+    try:
+        addr = parse_broker(broker)
+    except ValueError as exc:
+        raise _fail(f"--{exc}") from exc
+    host, port = addr.host, addr.port
+    if ca_file is not None and not addr.tls:
+        raise _fail(f"--ca-file is for a TLS broker: give --broker mqtts://{host}:8883 (not {broker!r})")
+    try:
+        tls = tls_context(None if ca_file is None else str(ca_file)) if addr.tls else None
+    except TlsError as exc:
+        raise _fail(f"--ca-file: {exc}") from exc
     field = _parse_plant(plant)
     if username is not None and username != farm:
         raise _fail(
@@ -230,7 +245,7 @@ def edge(
         house,
         ctl,
         ob,
-        MqttTransport(farm, host, port, farm, password, clock=clock),
+        MqttTransport(farm, host, port, farm, password, clock=clock, tls=tls),
         clock,
         farm,
         design,

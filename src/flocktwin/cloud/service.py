@@ -121,6 +121,7 @@ class CloudService:
         """The ingester (with a broker in the settings) and the HTTP server (``http``)."""
         if not self.opened:
             self.open()
+        tls = self._broker_tls()
         if http:
             self._start_http()
         if self.settings.escalation_tick_s > 0:
@@ -140,7 +141,24 @@ class CloudService:
                 password=None if pw is None else pw.get_secret_value(),
                 client_id=self.settings.client_id,
                 on_record=self.on_record,
+                tls=tls,
             )
+
+    def _broker_tls(self):  # type: ignore[no-untyped-def]
+        """The TLS context for an mqtts:// broker (None for plain MQTT), or ServiceError."""
+        from flocktwin.edge.mqtt import TlsError, tls_context
+
+        addr, ca = self.settings.broker_address, self.settings.mqtt_ca_file
+        if addr is None or not addr.tls:
+            if ca is not None:
+                raise ServiceError(
+                    f"a CA file is given but the broker {self.settings.broker!r} is not mqtts://HOST:PORT"
+                )
+            return None
+        try:
+            return tls_context(ca)
+        except TlsError as exc:
+            raise ServiceError(str(exc)) from exc
 
     def _start_http(self) -> None:
         import uvicorn

@@ -29,7 +29,12 @@ class CloudSettings(BaseModel):
 
     store: str = Field("flocktwin-cloud.db", description="SQLite path or postgresql://… URL.")
     listen: str = Field("127.0.0.1:8080", description="HTTP HOST:PORT (port 0: any free port).")
-    broker: str | None = Field("127.0.0.1:1883", description="MQTT broker HOST:PORT; None: no ingester.")
+    broker: str | None = Field(
+        "127.0.0.1:1883", description="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS; None: no ingester."
+    )
+    mqtt_ca_file: str | None = Field(
+        None, description="CA (PEM) that signed the broker's TLS certificate (mqtts://); default: the system's."
+    )
     mqtt_username: str | None = None
     mqtt_password: SecretStr | None = None
     client_id: str | None = Field(None, description="MQTT client id (a persistent session); default unique.")
@@ -70,10 +75,9 @@ class CloudSettings(BaseModel):
     @classmethod
     def _broker(cls, v: str | None) -> str | None:
         if v is not None:
-            try:
-                parse_hostport(v, "broker")
-            except SettingsError as exc:
-                raise ValueError(str(exc)) from exc
+            from flocktwin.edge.mqtt import parse_broker
+
+            parse_broker(v)  # its ValueError names what is wrong
         return v
 
     @property
@@ -82,7 +86,13 @@ class CloudSettings(BaseModel):
 
     @property
     def broker_hostport(self) -> tuple[str, int] | None:
-        return None if self.broker is None else parse_hostport(self.broker)
+        return None if self.broker is None else (self.broker_address.host, self.broker_address.port)
+
+    @property
+    def broker_address(self):  # type: ignore[no-untyped-def]  # edge.mqtt.BrokerAddress
+        from flocktwin.edge.mqtt import parse_broker
+
+        return None if self.broker is None else parse_broker(self.broker)
 
 
 def _first_error(exc: ValidationError) -> str:

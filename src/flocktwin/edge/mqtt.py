@@ -18,6 +18,11 @@ Two clients per edge, because the two jobs need different sessions:
 Both authenticate with the farm id as the broker username (the shipped ACL keys every
 farm's topics on it, ``deploy/mosquitto/flocktwin.acl``). Both reconnect by themselves;
 control never waits on them.
+
+TLS (``mqtts://HOST:8883``, :func:`parse_broker`, :func:`tls_context`): the broker's
+certificate chain and host name are verified against the given CA file (or the system's
+trust store without one); a failed verification is reported as such (not as "no broker"),
+once per change, like a refused login.
 """
 
 from __future__ import annotations
@@ -25,10 +30,12 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import ssl
 import threading
 import uuid
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import paho.mqtt.client as mqtt
 
@@ -66,7 +73,118 @@ def down_topic(farm: str) -> str:
 DOWN_KINDS = (SetpointPlan, HardSyncRequest, ParameterUpdate)
 
 
-def _client(client_id: str, username: str | None, password: str | None, clean: bool) -> mqtt.Client:
+@dataclass(frozen=True)
+class BrokerAddress:
+    """Where the broker listens, and whether the connection is TLS."""
+
+    host: str
+    port: int
+    tls: bool = False
+
+    def __str__(self) -> str:
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
+
+
+def parse_broker(value: str) -> BrokerAddress:
+    """``HOST:PORT``, ``mqtt://HOST[:PORT]`` (port 1883) or ``mqtts://HOST[:PORT]`` (TLS,
+    port 8883) -> :class:`BrokerAddress`; raises ValueError saying what is wrong."""
+    scheme, sep, rest = value.partition("://")
+    if not sep:
+        scheme, rest = "", value
+    elif scheme not in ("mqtt", "mqtts"):
+        raise ValueError(f"broker {value!r}: use HOST:PORT, mqtt://HOST:PORT or mqtts://HOST:PORT")
+    rest = rest.rstrip("/")
+    if rest.endswith("]") or ":" not in rest:  # no port: [::1] or a bare host
+        host, port = rest, ""
+    else:
+        host, _, port = rest.rpartition(":")
+    if not port:
+        if not scheme:
+            raise ValueError(f"broker {value!r} must be HOST:PORT (or mqtts://HOST:PORT for TLS)")
+        port = "8883" if scheme == "mqtts" else "1883"
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"broker {value!r}: the port must be a number in 1-65535 and the host given")
+    return BrokerAddress(host.strip("[]"), int(port), scheme == "mqtts")
+
+
+class TlsError(ValueError):
+    """A CA, certificate or key file that cannot be used; the message names it."""
+
+
+class _RecordingSocket(ssl.SSLSocket):
+    """Keeps the reason of a failed handshake on its context: paho's connect-fail callback
+    is given no exception, and "no broker answers" would hide a refused certificate."""
+
+    def do_handshake(self, block: bool = False) -> None:
+        failures = self.context.failures  # type: ignore[attr-defined]
+        try:
+            super().do_handshake(block)
+        except OSError as exc:  # SSLError, or a plain MQTT port that never answers the hello
+            failures[threading.get_ident()] = exc  # each paho client has its own network thread
+            raise
+        failures.pop(threading.get_ident(), None)
+
+
+class _RecordingContext(ssl.SSLContext):
+    sslsocket_class = _RecordingSocket
+    ca_file: str | None = None
+    failures: dict[int, OSError]
+
+
+def tls_context(
+    ca_file: str | None = None, cert_file: str | None = None, key_file: str | None = None
+) -> ssl.SSLContext:
+    """A client TLS context (TLS >= 1.2) that verifies the broker's certificate and host
+    name against ``ca_file`` (PEM; the system's trust store when None), optionally with a
+    client certificate. Raises :class:`TlsError` naming an unusable file."""
+    ctx = _RecordingContext(ssl.PROTOCOL_TLS_CLIENT)  # CERT_REQUIRED and check_hostname
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    ctx.ca_file, ctx.failures = ca_file, {}
+    try:
+        if ca_file is None:
+            ctx.load_default_certs()
+        else:
+            ctx.load_verify_locations(cafile=ca_file)
+    except FileNotFoundError as exc:
+        raise TlsError(f"no CA file {ca_file!r}") from exc
+    except (ssl.SSLError, OSError) as exc:
+        raise TlsError(f"the CA file {ca_file!r} holds no PEM certificate ({exc.strerror or exc})") from exc
+    if cert_file is not None:
+        try:
+            ctx.load_cert_chain(cert_file, key_file)
+        except FileNotFoundError as exc:
+            raise TlsError(f"no client certificate or key file ({cert_file!r}, {key_file!r})") from exc
+        except (ssl.SSLError, OSError) as exc:
+            raise TlsError(f"the client certificate {cert_file!r} or its key cannot be used ({exc})") from exc
+    return ctx
+
+
+def _connect_problem(host: str, port: int, tls: ssl.SSLContext | None) -> str:
+    """Why a connection attempt failed, as far as the client can tell."""
+    failure = getattr(tls, "failures", {}).get(threading.get_ident())  # paho calls this in its thread
+    if failure is None:
+        return f"no MQTT broker answers at {host}:{port}"
+    if isinstance(failure, ssl.SSLCertVerificationError):
+        ca = getattr(tls, "ca_file", None)
+        by = f"the CA file {ca}" if ca else "the system's trust store"
+        return (
+            f"the broker at {host}:{port} failed TLS verification against {by}:"
+            f" {failure.verify_message or failure.reason} (is it the CA that signed the broker's certificate,"
+            f" and does the certificate name {host}?)"
+        )
+    if isinstance(failure, ssl.SSLError):
+        return f"the TLS handshake with {host}:{port} failed: {failure.reason or failure} (is it a TLS listener?)"
+    why = f"{type(failure).__name__}: {failure}"
+    return f"the broker at {host}:{port} completed no TLS handshake ({why}): is it a TLS listener?"
+
+
+def _client(
+    client_id: str,
+    username: str | None,
+    password: str | None,
+    clean: bool,
+    tls: ssl.SSLContext | None = None,
+) -> mqtt.Client:
     c = mqtt.Client(
         mqtt.CallbackAPIVersion.VERSION2,
         client_id=client_id,
@@ -76,6 +194,12 @@ def _client(client_id: str, username: str | None, password: str | None, clean: b
     )
     if username is not None:
         c.username_pw_set(username, password)
+    if tls is not None:
+        c.tls_set_context(tls)
+        c.tls_insecure_set(False)  # the host name is checked (by the context, PROTOCOL_TLS_CLIENT)
+        failures = getattr(tls, "failures", None)
+        if failures is not None:  # each attempt starts clean: a broker down now is not a bad certificate
+            c.on_pre_connect = lambda client, userdata: failures.pop(threading.get_ident(), None)
     c.reconnect_delay_set(min_delay=0.1, max_delay=2.0)
     c.max_inflight_messages_set(100)
     c.max_queued_messages_set(0)
@@ -115,6 +239,7 @@ class HistoryClient:
         outbox: Outbox | None = None,
         clock: Clock | None = None,
         start: bool = True,
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self.outbox = outbox
         self.farm = farm
@@ -128,9 +253,9 @@ class HistoryClient:
         self._retry = RetrySchedule(initial_s=5.0, max_s=60.0)
         self._clock = clock or SystemClock()
         self._lock = threading.Lock()
-        self.c = _client(f"edge-{farm}", username, password, clean=False)
+        self.c = _client(f"edge-{farm}", username, password, clean=False, tls=tls)
         self.c.on_connect = self._on_connect
-        self.c.on_connect_fail = lambda c, u: self.status.set(f"no MQTT broker answers at {host}:{port}")
+        self.c.on_connect_fail = lambda c, u: self.status.set(_connect_problem(host, port, tls))
         self.c.on_disconnect = self._on_disconnect
         self.c.on_message = self._on_message
         if start:
@@ -233,6 +358,7 @@ class SparkplugClient:
         password: str | None = None,
         keepalive_s: int = 5,
         clock: Clock | None = None,
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self.hooks = hooks
         self._clock = clock or SystemClock()
@@ -242,13 +368,13 @@ class SparkplugClient:
         self._ncmd_mid: int | None = None
         self.inbox: deque = deque(maxlen=1000)
         self.status = _Status(f"edge {node} Sparkplug", f"{host}:{port}")
-        self.c = _client(f"spb-{group}-{node}", username, password, clean=True)
+        self.c = _client(f"spb-{group}-{node}", username, password, clean=True, tls=tls)
         # the will must change with every CONNECT (bdSeq + 1), and only a CONNECT that is
         # really sent may use up a number: the socket-open hook runs after the TCP
         # connection is made and right before paho sends CONNECT
         self.c.on_socket_open = self._on_socket_open
         self.c.on_connect = self._on_connect
-        self.c.on_connect_fail = lambda c, u: self.status.set(f"no MQTT broker answers at {host}:{port}")
+        self.c.on_connect_fail = lambda c, u: self.status.set(_connect_problem(host, port, tls))
         self.c.on_subscribe = self._on_subscribe
         self.c.on_disconnect = self._on_disconnect
         self.c.on_message = self._on_message
@@ -316,11 +442,13 @@ class MqttTransport:
         password: str | None = None,
         group: str = "flocktwin",
         clock: Clock | None = None,
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self.farm, self.group = farm, group
         self._clock = clock or SystemClock()
         self._args = (host, port, username, password)
-        self.history = HistoryClient(farm, host, port, username, password, outbox=None, start=False)
+        self._tls = tls
+        self.history = HistoryClient(farm, host, port, username, password, outbox=None, start=False, tls=tls)
         self.live: SparkplugClient | None = None
 
     @property
@@ -330,7 +458,7 @@ class MqttTransport:
     def start(self, live: LiveHooks) -> None:
         host, port, user, pw = self._args
         self.history.start()
-        self.live = SparkplugClient(self.group, self.farm, live, host, port, user, pw, clock=self._clock)
+        self.live = SparkplugClient(self.group, self.farm, live, host, port, user, pw, clock=self._clock, tls=self._tls)
 
     def history_up(self) -> bool:
         return self.history.connected.is_set()
@@ -387,6 +515,7 @@ class CloudMqtt:
         client_id: str | None = None,
         farms: str = "+",
         on_record: Callable[[object], None] | None = None,
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self._factory = store_factory
         self._on_record = on_record  # e.g. the soft-sync cloud twin; sees each new record once
@@ -399,9 +528,9 @@ class CloudMqtt:
         self._closing = False
         self.status = _Status(f"cloud {self.client_id}", f"{host}:{port}")
         self._farms = farms
-        self.c = _client(self.client_id, username, password, clean=client_id is None)
+        self.c = _client(self.client_id, username, password, clean=client_id is None, tls=tls)
         self.c.on_connect = self._on_connect
-        self.c.on_connect_fail = lambda c, u: self.status.set(f"no MQTT broker answers at {host}:{port}")
+        self.c.on_connect_fail = lambda c, u: self.status.set(_connect_problem(host, port, tls))
         self.c.on_disconnect = self._on_disconnect
         self.c.on_message = self._on_message
         self.c.connect_async(host, port, keepalive=5)
