@@ -215,3 +215,14 @@ def test_cli_export_and_onboard(env, tmp_path):
         assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
     r = runner.invoke(app, ["aas", "onboard", str(out), "--store", str(tmp_path / "y.db")])
     assert r.exit_code == 2 and "not an AASX package" in r.output
+    # flocktwin cloud --onboard: into the running service, and a bad package stops it with exit 2
+    import typer
+
+    from flocktwin.cli.aas import onboard_packages
+
+    svc2 = make_service(str(tmp_path / "z.db"))
+    onboard_packages(svc2, [tmp_path / "f9.aasx"])
+    assert svc2.design("f9") == load_preset("default").design_view()
+    with pytest.raises(typer.Exit) as exc:
+        onboard_packages(svc2, [out])
+    assert exc.value.exit_code == 2

@@ -82,3 +82,22 @@ def onboard(
             soft_wrap=True,
             highlight=False,
         )
+
+
+def onboard_packages(svc: object, packages: list[Path]) -> None:
+    """``flocktwin cloud --onboard``: the packages' farms into the running service ``svc``;
+    a package that cannot be onboarded stops the service and exits 2 with one line."""
+    from flocktwin.cloud.aas.package import PackageError
+    from flocktwin.cloud.aas.package import onboard as onboard_into
+
+    try:
+        for p in packages:
+            for f in onboard_into(svc, p):
+                console.print(
+                    f"cloud: farm {f.farm!r} onboarded from {p} (blueprint {f.design.name!r})",
+                    soft_wrap=True,
+                    highlight=False,
+                )
+    except PackageError as exc:
+        svc.stop()  # type: ignore[attr-defined]
+        _fail(str(exc))

@@ -92,6 +92,9 @@ def cloud(
     config: Annotated[
         Path | None, typer.Option(help="TOML settings file ([cloud] table; unknown keys are errors).")
     ] = None,
+    onboard: Annotated[
+        list[Path] | None, typer.Option(help="AASX package: create its farms, its TechnicalData their blueprint.")
+    ] = None,
 ) -> None:
     """The cloud service: stores every farm's records exactly once and acknowledges them,
     keeps a soft-synced cloud twin per farm, raises the alerts, and serves the API
@@ -142,6 +145,10 @@ def cloud(
             raise typer.Exit(2) from exc
     try:
         svc = start_service(settings, admin_password_opt, listen is not None, house_design)
+        if onboard:
+            from flocktwin.cli.aas import onboard_packages
+
+            onboard_packages(svc, onboard)
     except typer.Exit:
         if emb is not None:
             emb.kill()
