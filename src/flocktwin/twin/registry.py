@@ -26,7 +26,7 @@ from flocktwin.twin.residual.network import ResidualNet
 
 log = logging.getLogger(__name__)
 
-# the training loss's data scales (study.hybrid.DATA_SCALE / DATA_REL): K, % RH, ppm, ppm
+# the training loss's data scales (twin.training.DATA_SCALE / DATA_REL): K, % RH, ppm, ppm
 LOSS_SCALE = np.array([0.3, 2.0, 100.0, 0.5])
 LOSS_REL = np.array([0.0, 0.0, 0.0, 0.05])
 

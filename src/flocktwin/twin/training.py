@@ -1,5 +1,9 @@
 """Training the hybrid twin's residual (cloud side, PyTorch; never at the edge).
 
+PyTorch is imported only inside the functions that train (:func:`_torch`), so importing
+this module costs nothing without the ``hybrid`` extra; the cloud's retraining
+(``cloud/retrain.py``) and the studies (``study/hybrid.py`` re-exports these names) call it.
+
 The residual of :mod:`flocktwin.twin.residual` is trained by *multiple shooting through
 the hybrid model*: windows of the recorded 1-min stream (measured group means, inputs,
 weather; never the testbed's truth) start from the calibrated model's segment start, the
@@ -187,7 +191,7 @@ def _torch():
     try:
         import torch
     except ImportError as exc:  # pragma: no cover - the 'ml' extra
-        raise ImportError("training the residual needs PyTorch: pip install 'flocktwin[ml]'") from exc
+        raise ImportError("training the residual needs PyTorch: pip install 'flocktwin[hybrid]'") from exc
     torch.set_num_threads(1)
     return torch
 
@@ -292,9 +296,7 @@ class TorchTwin:
             "g_w": ua * p[T.P_GOS] + p[T.P_GSA],
             "k_c": qv * p[T.P_CO2_OUT] + 1e6 * q_heat * p[T.P_HEAT_CO2],
             "k_n": 1e3 * gn / p[T.P_RHO_NH3],
-            "k_h": qv * wout
-            + qtu * pad * dwb * (1006.0 / 2450.0)
-            + (q_heat * p[T.P_HEAT_H2O] * 1000.0 + gw) / rho,
+            "k_h": qv * wout + qtu * pad * dwb * (1006.0 / 2450.0) + (q_heat * p[T.P_HEAT_H2O] * 1000.0 + gw) / rho,
             "wh": 1e3 * 0.031 * torch.clamp(age, min=0.5) * p[T.P_BIRDS] / 86400.0 / p[T.P_RHO_NH3] / V,
         }
         t = {k: v.expand_as(qv) for k, v in t.items()}
@@ -613,5 +615,11 @@ def export_onnx(net: ResidualNet, path) -> None:
         for lin, Wm, b in ((m.l1, net.W1, net.b1), (m.l2, net.W2, net.b2), (m.l3, net.W3, net.b3)):
             lin.weight.copy_(torch.as_tensor(Wm))
             lin.bias.copy_(torch.as_tensor(b))
-    torch.onnx.export(m, (torch.zeros(1, K.N_IN, dtype=torch.float64),), str(path), input_names=["phi"],
-                      output_names=["z"], dynamic_axes={"phi": {0: "n"}, "z": {0: "n"}})
+    torch.onnx.export(
+        m,
+        (torch.zeros(1, K.N_IN, dtype=torch.float64),),
+        str(path),
+        input_names=["phi"],
+        output_names=["z"],
+        dynamic_axes={"phi": {0: "n"}, "z": {0: "n"}},
+    )
