@@ -161,6 +161,13 @@ def test_api_serves_live_values_and_needs_credentials(env):
         raw = readings.raw_latest(conn, "farm-a")
     # the independent reference: the mean of the latest snapshot's air temperatures in the store
     assert r.json()["AirTemperature"] == pytest.approx(readings.group_mean(raw.values, "temp_"), abs=1e-9)
+    # a new hour of records shows at once (the repository is rebuilt when a record arrives)
+    assert feed(svc, day_records("farm-a", hours=4)) > 0
+    with svc.engine.connect() as conn:
+        raw2 = readings.raw_latest(conn, "farm-a")
+    assert raw2.t > raw.t
+    r = c.get(f"/api/v3.0/submodels/{sm}/submodel-elements/AirTemperature/$value")
+    assert r.json()["AirTemperature"] == pytest.approx(readings.group_mean(raw2.values, "temp_"), abs=1e-9)
     # the blueprint served equals the store's, and the File's bytes are the blueprint JSON
     doc = b64(ids.submodel_id("farm-a", "Documentation"))
     att = c.get(f"/api/v3.0/submodels/{doc}/submodel-elements/Document01.DocumentVersion.DigitalFile/attachment")

@@ -6,7 +6,8 @@ Identifiers in paths and queries are base64url-encoded (without padding); lists 
 with ``limit`` and an opaque ``cursor`` (``paging_metadata.cursor`` of the previous page);
 errors are the spec's ``Result`` (``{"messages": [...]}``) with 400 for a bad parameter,
 401 without credentials, 404 for an unknown or invisible id. Values are live: every request
-reads the store (a repository built at most once per second and per set of visible farms).
+reads the store: a repository is rebuilt when a record, a farm or an alert changed, and
+at least every CACHE_S (the flock's age and the link state move with the clock).
 
 Access: a bearer token of ``/api/v1/token`` (or the dashboard's session cookie) shows the
 shells of the user's farms; without credentials the API answers 401, unless the service is
@@ -37,7 +38,7 @@ PROFILES = [
     PREFIX + "AssetAdministrationShellRepositoryServiceSpecification/SSP-002",
     PREFIX + "SubmodelRepositoryServiceSpecification/SSP-002",
 ]
-CACHE_S = 1.0  # a repository is rebuilt from the store at most this often [s]
+CACHE_S = 10.0  # an unchanged repository is still rebuilt after this long (the flock's age, link state) [s]
 
 router = APIRouter(tags=["aas"])
 
@@ -167,21 +168,33 @@ _lock = threading.Lock()
 
 
 def _repo(request: Request, farms: list[str]) -> Repo:
+    """The repository of ``farms``: reused while nothing it shows has changed (no new record,
+    farm or alert change) and it is younger than CACHE_S, else rebuilt from the store."""
+    from flocktwin.cloud import alerts
+    from flocktwin.cloud.farms import list_farms
+
     state = request.app.state
+    svc = state.service
+    with svc.engine.connect() as conn:
+        rows = list_farms(conn, frozenset(farms))
+        n_open = alerts.open_counts(conn)
+    key = tuple(
+        (r["id"], r["name"], r["last_record_t"], svc.last_contact(r), svc.link_state(r), n_open.get(r["id"], 0))
+        for r in rows
+    )
     with _lock:
         cache = getattr(state, "aas_cache", None)
         if cache is None:
             cache = state.aas_cache = {}
-        key = tuple(farms)
         hit = cache.get(key)
         if hit is not None and time.monotonic() - hit[0] < CACHE_S:
             return hit[1]
     statics = getattr(state, "aas_static", None)
     if statics is None:
         statics = state.aas_static = {}
-    repo = build_repo(state.service, farms, str(request.base_url).rstrip("/"), statics)
+    repo = build_repo(svc, farms, str(request.base_url).rstrip("/"), statics)
     with _lock:
-        cache.clear()  # one entry per process is enough: users rarely differ within a second
+        cache.clear()  # one entry is enough: it serves every request until something changes
         cache[key] = (time.monotonic(), repo)
     return repo
 
