@@ -17,9 +17,11 @@ from pathlib import Path
 
 import httpx
 import pytest
+import sqlalchemy as sa
 
-from flocktwin.cloud import farms
-from flocktwin.cloud.auth import Role
+from flocktwin.cloud import db, farms, report
+from flocktwin.cloud.api.reports import build_for_flock
+from flocktwin.cloud.auth import Role, load_principal
 from test_cloud_support import DAY0, backends, chromium, day_records, feed, make_service, store_url
 
 PW = "dashboard-pw-1"
@@ -37,6 +39,10 @@ def served(tmp_path_factory):
         with svc.tx() as conn:
             svc.create_user(conn, "mgr-b", PW, Role.MANAGER, ["farm-b"])
             svc.flock_b = farms.create_flock(conn, "farm-b", DAY0 - 7 * 86400.0, 20000, "Ross 308", "flock b1")
+        with svc.tx() as conn:  # an archived report for the reports page
+            uid = conn.execute(sa.select(db.users.c.id).where(db.users.c.username == "admin")).scalar_one()
+            admin = load_principal(conn, uid, "admin", Role.ADMIN)
+            report.archive(conn, "farm-b", build_for_flock(svc, conn, admin, "farm-b", svc.flock_b), uid, DAY0)
         svc.start()
         yield svc
         svc.stop()
@@ -68,6 +74,11 @@ def test_pages_need_a_session_and_hide_other_tenants(served):
     fl = c.get(f"/farms/farm-b/flocks/{served.flock_b}")
     assert fl.status_code == 200 and 'data-signal="Ross objective"' in fl.text
     assert "welfare-report?format=pdf" in fl.text
+    # the reports page: farm-b's archived report with its downloads, as the session sees it
+    rp = c.get("/reports").text
+    assert 'class="report"' in rp and "flock b1" in rp and "farm-a" not in rp
+    href = re.search(r'href="(/api/v1/reports/\d+\?format=pdf)"', rp).group(1)
+    assert c.get(href).content.startswith(b"%PDF")
 
 
 def test_log_in_see_fleet_open_farm_read_chart_acknowledge(served, tmp_path):
@@ -97,7 +108,7 @@ def test_log_in_see_fleet_open_farm_read_chart_acknowledge(served, tmp_path):
             # the temperature chart: six sensors over the simulated day at 5 min, the twin hourly with its band
             chart = page.locator("#chart-t_air")
             expect(chart.locator("svg.chart")).to_be_visible()
-            sensors = chart.locator('g.series:not(.estimate)')
+            sensors = chart.locator("g.series:not(.estimate)")
             expect(sensors).to_have_count(6)
             pts = [int(sensors.nth(i).get_attribute("data-points")) for i in range(6)]
             assert all(280 <= n <= 289 for n in pts), pts  # 24 h / 5 min = 288 (+1 at the end), door-rebuilt
@@ -120,6 +131,13 @@ def test_log_in_see_fleet_open_farm_read_chart_acknowledge(served, tmp_path):
             expect(done).to_have_count(1)
             expect(done.locator(".status")).to_contain_text("acknowledged by admin")
             _save(page, tmp_path, "4-acknowledged")
+            # the reports page: the archived report of flock b1, its PDF as stored
+            page.click("#nav-reports")
+            row = page.locator("tr.report", has_text="flock b1")
+            expect(row).to_have_count(1)
+            pdf = page.request.get(served.url + row.locator("a.pdf").get_attribute("href"))
+            assert pdf.ok and pdf.body().startswith(b"%PDF")
+            _save(page, tmp_path, "5-reports")
         finally:
             browser.close()
     with served.engine.connect() as conn:
@@ -129,5 +147,5 @@ def test_log_in_see_fleet_open_farm_read_chart_acknowledge(served, tmp_path):
 
         acts = conn.execute(sa.select(db.audit.c.action, db.audit.c.username)).all()
     assert ("alert.acknowledge", "admin") in [tuple(a) for a in acts]
-    shots = ("1-fleet", "2-farm", "3-alerts", "4-acknowledged")
+    shots = ("1-fleet", "2-farm", "3-alerts", "4-acknowledged", "5-reports")
     assert all((tmp_path / f"{n}.png").stat().st_size > 10_000 for n in shots)

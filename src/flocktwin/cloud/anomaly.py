@@ -10,8 +10,10 @@ fixed limit (the limits are the rules' job, ``rules.py``):
   (1.4826 MAD, at least ``floor``) feeds a one-sided CUSUM (allowance ``k``, decision
   interval ``h``, in spreads): an alarm when the rise has outrun the flock's expected
   trend for a few hours and the hour itself is ``z_min`` spreads out (sudden, not the
-  slow day-to-day wander); cleared when the CUSUM has stayed at zero for ``clear_h`` hours
-  (the new level has become the baseline, or the rise is gone).
+  slow day-to-day wander); cleared when the CUSUM has stayed at zero for ``clear_h`` hours.
+  An alarm's hours (from its onset) stay out of later references, so that a rise and its
+  repair do not bend the trend into a false alarm, for at most ``max_h`` hours (then the
+  new level is the flock's baseline).
 - **Activity drop** (``ACTIVITY_DROP``): the edge sends no camera activity feature
   (its hourly records carry the climate sensors and actuator positions), so activity is
   read from the birds' CO2 production, which follows their heat production (CIGR 2002:
@@ -61,6 +63,7 @@ class CusumConfig:
     h: float = 6.0  # decision interval [spreads]
     floor: float = 0.5  # least spread [signal units]
     clear_h: int = 6  # CUSUM at zero this long clears an alarm [h]
+    max_h: int = 48  # an alarm's hours stay out of the reference this long at most [h]
     direction: int = 1  # +1 rises, -1 drops
     relative: bool = False  # the floor is a share of the predicted value [-]
     z_min: float = 0.0  # the hour that raises must itself be this far out [spreads]
@@ -90,6 +93,25 @@ def _design_matrix(x: np.ndarray, exog: np.ndarray | None = None) -> np.ndarray:
     return np.column_stack(cols)
 
 
+def _median(a: np.ndarray) -> float:
+    """The median of a small 1-D array (np.median's overhead dominates at this size)."""
+    b = np.sort(a)
+    n = b.size
+    return float(b[n // 2]) if n % 2 else 0.5 * float(b[n // 2 - 1] + b[n // 2])
+
+
+def _spread(res: np.ndarray) -> float:
+    """1.4826 MAD: the SD of normal residuals, robust to outliers."""
+    return 1.4826 * _median(np.abs(res - _median(res)))
+
+
+def _fit(A: np.ndarray, y: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.solve(A.T @ A, A.T @ y)
+    except np.linalg.LinAlgError:  # a degenerate reference (a constant regressor)
+        return np.linalg.lstsq(A, y, rcond=None)[0]
+
+
 def trend_reference(x: np.ndarray, v: np.ndarray, exog: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
     """A robust fit of level, slope, a 24-h harmonic (and the columns of ``exog``, known
     causes such as the heaters' output) to (hours ``x``, values ``v``): the coefficients and
@@ -101,16 +123,14 @@ def trend_reference(x: np.ndarray, v: np.ndarray, exog: np.ndarray | None = None
     if ok.sum() < 12:
         return None
     A, y = _design_matrix(x[ok], None if exog is None else exog[ok]), v[ok]
-    coef = np.linalg.lstsq(A, y, rcond=None)[0]
+    coef = _fit(A, y)
     for _ in range(2):
         res = y - A @ coef
-        s = 1.4826 * float(np.median(np.abs(res - np.median(res))))
-        keep = np.abs(res) <= 3.0 * max(s, 1e-12)
+        keep = np.abs(res) <= 3.0 * max(_spread(res), 1e-12)
         if keep.sum() < 12 or keep.all():
             break
-        coef = np.linalg.lstsq(A[keep], y[keep], rcond=None)[0]
-    res = y - A @ coef
-    return coef, 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        coef = _fit(A[keep], y[keep])
+    return coef, _spread(y - A @ coef)
 
 
 def cusum_episodes(
@@ -125,13 +145,15 @@ def cusum_episodes(
     z = np.full(n, np.nan)
     S = np.full(n, np.nan)
     dev = np.full(n, np.nan)
+    excluded = np.zeros(n, dtype=bool)  # an alarm's hours: not the flock's baseline
     s, t_zero, since_zero = 0.0, None, 0
     out: list[Episode] = []
     cur: dict[str, Any] | None = None
     for i in range(n):
         lo, hi = np.searchsorted(x, x[i] - cfg.guard_h - cfg.ref_h), np.searchsorted(x, x[i] - cfg.guard_h)
         ex = None if exog is None else exog[lo:hi]
-        ref = trend_reference(x[lo:hi], v[lo:hi], ex) if hi - lo >= cfg.ref_h // 2 else None
+        vr = np.where(excluded[lo:hi], np.nan, v[lo:hi])
+        ref = trend_reference(x[lo:hi], vr, ex) if hi - lo >= cfg.ref_h // 2 else None
         if ref is None or not math.isfinite(v[i]) or (exog is not None and not np.all(np.isfinite(exog[i]))):
             continue
         coef, spread = ref
@@ -143,6 +165,7 @@ def cusum_episodes(
         if cur is not None:
             s = min(s, 2.0 * cfg.h)  # bounded, so that an alarm clears soon after its cause
             cur["peak"] = max(cur["peak"], z[i])
+            excluded[i] = t[i] - cur["t"] <= 3600.0 * cfg.max_h and z[i] > cfg.k
         S[i] = s
         if s == 0.0:
             t_zero = float(t[i])
@@ -152,6 +175,7 @@ def cusum_episodes(
         if cur is None and s > cfg.h and z[i] >= cfg.z_min:
             cur = {"t": float(t[i]), "onset": t_zero if t_zero is not None else float(t[i]), "peak": z[i],
                    "change": float(dev[i])}  # fmt: skip
+            excluded[np.searchsorted(t, cur["onset"], side="right") : i + 1] = True
         elif cur is not None and since_zero >= cfg.clear_h:
             out.append(Episode(cur["t"], cur["onset"], float(t[i]), float(cur["peak"]), cur["change"]))
             cur = None
@@ -225,10 +249,10 @@ def activity_drop(stats: list[dict[str, Any]], p: np.ndarray, cfg: CusumConfig =
 @dataclass(frozen=True)
 class MortalityConfig:
     ref_d: int = 7  # days of baseline before the day judged [d]
-    z: float = 4.0  # robust z-score of one day [-]
+    z: float = 5.0  # robust z-score of one day [-]
     k: float = 1.0  # CUSUM allowance [spreads]
-    h: float = 5.0  # CUSUM decision interval [spreads]
-    min_fraction: float = 0.0005  # the day's excess at least this share of the birds alive [-]
+    h: float = 8.0  # CUSUM decision interval [spreads]
+    min_fraction: float = 0.001  # the day's excess at least this share of the birds alive (the rule's 0.1 %) [-]
 
 
 @dataclass(frozen=True)

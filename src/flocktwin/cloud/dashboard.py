@@ -6,7 +6,8 @@ Pages: ``/login``, ``/`` (the fleet: every farm's status, welfare, open alerts, 
 last contact), ``/farms/{farm}`` (current sensors with quality, actuators, setpoints,
 the twin's estimate, and charts of T, RH, CO2 and NH3 per sensor with the twin's
 estimate and its band), ``/farms/{farm}/flocks/{id}`` (growth against Ross, mortality,
-FCR, welfare hours, energy), ``/alerts`` (with acknowledgement). The session is the API's
+FCR, welfare hours, energy), ``/alerts`` (with acknowledgement), ``/reports`` (the
+archived welfare reports with their HTML and PDF). The session is the API's
 bearer token in an HttpOnly, SameSite=Strict cookie; a write from a page goes to the API
 with the ``X-Flocktwin-CSRF`` header, which a cross-site form cannot send.
 """
@@ -190,3 +191,17 @@ def alerts_page(svc: Service, request: Request, status: str | None = None) -> HT
     with svc.engine.connect() as conn:
         rows = alerts.list_alerts(conn, who, None, status, 500)
     return render(request, "alerts.html", user=who, alerts=rows, status=status)
+
+
+@router.get("/reports", response_class=HTMLResponse)
+def reports_page(svc: Service, request: Request) -> HTMLResponse:
+    """The report archive (``cloud/report.py``): every stored welfare report of the user's
+    farms with its HTML and PDF, and each flock's report made now from the stored data."""
+    from flocktwin.cloud import report
+
+    who = page_user(request)
+    with svc.engine.connect() as conn:
+        visible = [f["id"] for f in farms.list_farms(conn, None if who.all_farms else who.farms)]
+        rows = report.archived(conn, visible, 500)
+        flocks = [dict(fl, farm_id=f) for f in visible for fl in farms.flocks(conn, f)]
+    return render(request, "reports.html", user=who, reports=rows, flocks=flocks)

@@ -341,7 +341,8 @@ def mortality_spike(
 
 # ----------------------------------------------------------------------------- analytics
 MAINTENANCE_CODES = ("SENSOR_DRIFT", "FAN_DERATE")
-ANALYTICS_HOURS = 72  # history the hourly analytics read [h]
+MAINTENANCE_HOURS = 48  # history of the drift and fan findings (24-h reference and 6-h window inside) [h]
+ANALYTICS_HOURS = 144  # history the hourly analytics read: the 54-h reference after an alarm of up to 48 h [h]
 
 
 def mortality_anomaly(conn: Connection, farm: str, flock: dict[str, Any], days: list[dict[str, Any]]) -> list[int]:
@@ -372,8 +373,9 @@ def analytics_hour(conn: Connection, farm: str, design: HouseDesign, t_end: floa
     if len(stats) < 30:
         return []
     new = climate_alerts(conn, farm, AnomalyDetector(design), stats)
+    recent = stats[-MAINTENANCE_HOURS:]  # the findings need their reference and hold, no more
     for prefix in ("temp_", "rh_"):
-        for f in sensor_drift(stats, prefix):
+        for f in sensor_drift(recent, prefix):
             aid = raise_alert(conn, farm, "SENSOR_DRIFT", f"SENSOR_DRIFT:{f.sensor}", "minor",
                               f"sensor {f.sensor} drifting {f.rate_per_h:+.3f}/h (offset {f.offset:+.2f} now):"
                               " calibration due", f.t_detect,
@@ -382,7 +384,7 @@ def analytics_hour(conn: Connection, farm: str, design: HouseDesign, t_end: floa
             if aid is not None:
                 new.append(aid)
     twin = readings.bodies(conn, farm, stream="twin", t0=t_end - 3600.0 * ANALYTICS_HOURS, t1=t_end + 1.0)
-    fd = fan_derate(stats, design, twin)
+    fd = fan_derate(recent, design, twin)
     if fd is not None:
         aid = raise_alert(conn, farm, "FAN_DERATE", "FAN_DERATE", "major",
                           f"fans delivering {100 * fd.derate:.0f} % less than before against the datasheet",

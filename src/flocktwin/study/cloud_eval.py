@@ -295,3 +295,30 @@ def evaluate_fan(runs: int = 4, clean: int = 2, seed: int = 1, days: float = 3.0
         "derate_bias_pts_mean": 100.0 * float(np.mean(errs)) if errs else float("nan"),
         "per_run": per,
     }
+
+
+def simulated_flock_report(seed: int = 1, days: int = 42, out_dir: str = ".") -> dict[str, Any]:
+    """A testbed flock of ``days`` from placement (default preset, the RBC) through the
+    welfare report (``cloud/report.py``) from what its edge would have sent: the hourly
+    statistics, and a daily sheet drawn around the testbed's mortality (``daily_mortality``,
+    seeded) with no weighing (the density from the Ross objective). Writes
+    ``welfare-<seed>.html`` and ``.pdf`` to ``out_dir``; returns the paths and the totals."""
+    from pathlib import Path
+
+    from flocktwin.cloud import report, views
+    from flocktwin.cloud.templating import render_string
+
+    run = run_house(seed, 24 * days)
+    sheet = daily_mortality(np.random.default_rng(seed), days, run.birds_placed, {})
+    flock = {"id": 1, "name": f"testbed flock, seed {seed}", "strain": "Ross 308", "birds_placed": run.birds_placed,
+             "placed_at": 0.0, "ended_at": 86400.0 * days}  # fmt: skip
+    rep = views.clean(report.build("testbed", flock, sheet, run.stats, [], _design()))
+    data = report.pdf(rep)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    html, pdf = out / f"welfare-{seed}.html", out / f"welfare-{seed}.pdf"
+    html.write_text(render_string("report.html", r=rep, sha=report.sha256(data)), encoding="utf-8")
+    pdf.write_bytes(data)
+    return {"html": str(html), "pdf": str(pdf), "sha256": report.sha256(data), "hours": rep["hours"],
+            "days": len(rep["days"]), "hours_over": rep["hours_over"], "peak_density_kg_m2": rep["peak_density_kg_m2"],
+            "density_note": rep["density_note"], "cum_mortality_pct": rep["days"][-1]["cum_mortality_pct"]}  # fmt: skip
