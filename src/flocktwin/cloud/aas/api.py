@@ -214,7 +214,7 @@ def _visible(request: Request) -> list[str]:
         except AuthError as exc:
             raise AasError(401, str(exc)) from exc
         ids = None if who.all_farms else who.farms
-    elif getattr(svc.settings, "aas_public_read", False):
+    elif svc.settings.aas_public_read:
         ids = None
     else:
         raise AasError(401, "not authenticated: send 'Authorization: Bearer <token>' (POST /api/v1/token)")

@@ -85,14 +85,14 @@ def modbus(base: str) -> Any:
     )
 
 
-def opcua(base: str, signals: tuple[str, ...], twin: tuple[str, ...]) -> Any:
+def opcua(base: str, signals: tuple[str, ...]) -> Any:
     from flocktwin.twin.layout import STATE_NAMES
 
     op = ids.sem("opcua/")
     ns = "urn:flocktwin:edge"
-    nodes = [("FarmId", "House.FarmId", "Farm id", None)]
-    nodes += [(s, f"House.Sensors.{s}", f"Sensor {s}", None) for s in signals if not s.startswith("pos_")]
-    nodes += [(f"twin_{s}", f"House.Twin.{s}", f"Twin estimate {s}", None) for s in (twin or STATE_NAMES)]
+    nodes = [("FarmId", "House.FarmId", "Farm id")]
+    nodes += [(s, f"House.Sensors.{s}", f"Sensor {s}") for s in signals if not s.startswith("pos_")]
+    nodes += [(f"twin_{s}", f"House.Twin.{s}", f"Twin estimate {s}") for s in STATE_NAMES]
     props = [
         smc(
             ids.id_short(key),
@@ -107,7 +107,7 @@ def opcua(base: str, signals: tuple[str, ...], twin: tuple[str, ...]) -> Any:
             ],
             AID["PropertyDefinition"],
         )
-        for key, nid, title, _ in nodes
+        for key, nid, title in nodes
     ]
     return _interface(
         "InterfaceOPCUA",
@@ -146,11 +146,10 @@ def mqtt(base: str, farm: str, group: str) -> Any:
 def asset_interfaces(f: Any) -> model.SubmodelElementCollection:
     """The AID collection of a farm (``f``: FarmFacts)."""
     e = f.endpoints
-    twin = tuple(k for k in f.twin_state) if f.twin_state else ()
     signals = f.signals or ("temp_1", "rh_1", "co2_1", "nh3_1", "t_out")
     return smc(
         "AssetInterfacesDescription",
-        [modbus(e.modbus), opcua(e.opcua, signals, twin and ()), mqtt(e.mqtt, f.farm, e.sparkplug_group)],
+        [modbus(e.modbus), opcua(e.opcua, signals), mqtt(e.mqtt, f.farm, e.sparkplug_group)],
         ids.sem("DigitalTwinConfiguration/AssetInterfacesDescription"),
         supp=(AID["Submodel"],),
     )

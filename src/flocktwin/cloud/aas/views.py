@@ -197,11 +197,6 @@ def reference(submodel_id: str, chain: list[dict[str, Any]]) -> dict[str, Any]:
     return {"type": "ModelReference", "keys": keys}
 
 
-def reference_chain(sm: dict[str, Any], path: str) -> dict[str, Any]:
-    _, chain = find(sm.get("submodelElements", []), path)
-    return reference(sm["id"], chain)
-
-
 def paths(elements: list[dict[str, Any]], prefix: str = "", level: str = "deep", in_list: bool = False) -> list[str]:
     """The idShort paths of ``elements`` and (``deep``) of everything below them."""
     out = []
