@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,6 +82,8 @@ class CloudService:
             Mailer(settings.smtp_host, settings.smtp_port, settings.smtp_sender), settings.public_url
         )
         self._ticker: threading.Thread | None = None
+        self._retrainer: threading.Thread | None = None
+        self._retrain: Any = None  # retrain.RetrainSchedule, made on first use
         self._stopping = threading.Event()
         self.opened = False
         self.port: int | None = None
@@ -128,6 +131,10 @@ class CloudService:
             self._stopping.clear()
             self._ticker = threading.Thread(target=self._tick_loop, daemon=True, name="cloud-escalation")
             self._ticker.start()
+        if self.settings.model_registry is not None:
+            self._stopping.clear()
+            self._retrainer = threading.Thread(target=self._retrain_loop, daemon=True, name="cloud-retrain")
+            self._retrainer.start()
         if self.settings.broker is not None:
             from flocktwin.edge.mqtt import CloudMqtt
 
@@ -207,6 +214,13 @@ class CloudService:
             except Exception:  # the loop must outlive one bad tick (a store hiccup)
                 log.exception("cloud: the escalation tick failed")
 
+    def _retrain_loop(self) -> None:
+        while not self._stopping.wait(min(3600.0, 3600.0 * self.settings.retrain_every_h)):
+            try:
+                self.retrain_if_due()
+            except Exception:  # a failed run (no torch, a store hiccup) must not end the service
+                log.exception("cloud: retraining failed")
+
     def tick(self) -> list[tuple[int, str]]:
         """LINK_DOWN for farms silent too long, then escalation of unacknowledged alerts
         (on the service's clock); the notifications sent."""
@@ -214,6 +228,27 @@ class CloudService:
         with self.tx() as conn:
             rules.link_down(conn, now, 3600.0 * self.settings.link_alert_after_h)
             return self.escalator.tick(conn, now)
+
+    def retrain_if_due(self) -> list | None:
+        """Weekly retraining (``settings.model_registry``; ``cloud/retrain.py``) when due on
+        the service's clock: a version per farm, offered to its edge when the ingester runs.
+        The results (``retrain.FarmResult``), or None when not due or not configured."""
+        if self.settings.model_registry is None:
+            return None
+        from flocktwin.cloud import retrain
+
+        if self._retrain is None:
+            every = 3600.0 * self.settings.retrain_every_h
+            self._retrain = retrain.RetrainSchedule(Path(self.settings.model_registry), every)
+        now = self.clock.now()
+        if not self._retrain.due(now):
+            return None
+        self._retrain.last_run = now
+        results = retrain.retrain(self.engine, self.settings.model_registry, now, default_design=self.default_design)
+        for r in results:
+            if r.update is not None and self.mqtt is not None:
+                self.mqtt.send(r.update)
+        return results
 
     def stop(self) -> None:
         self._stopping.set()

@@ -56,6 +56,10 @@ class CloudSettings(BaseModel):
         description="How often alerts are checked for escalation and links for LINK_DOWN (0: only by tick()). [s]",
     )
     twin_sync: bool = Field(True, description="Keep a soft-synced cloud twin per farm (scores the sync error).")
+    model_registry: str | None = Field(
+        None, description="Folder of the residual model registry; set: weekly retraining (cloud/retrain.py)."
+    )
+    retrain_every_h: float = Field(168.0, gt=0, description="Retraining interval (the service's clock). [h]")
     smtp_host: str = Field("127.0.0.1", description="SMTP relay for e-mail escalation.")
     smtp_port: int = Field(25, ge=1, le=65535)
     smtp_sender: str = Field("flocktwin@localhost", description="From: of escalation e-mail.")
