@@ -19,6 +19,24 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def open_service(store: str, create: bool = False):  # type: ignore[no-untyped-def]
+    """An opened CloudService over ``store`` without broker, HTTP or cloud twin (``create``:
+    a new SQLite file may be made); exit 2 with one line for a store that is not there."""
+    from flocktwin.cloud.service import CloudService, ServiceError
+    from flocktwin.cloud.settings import CloudSettings
+
+    sqlite = not store.startswith(("postgresql://", "postgres://"))
+    if sqlite and not create and not Path(store.removeprefix("sqlite:///")).is_file():
+        _fail(f"no store at {store!r} (give --store, or --preset to export a blueprint)")
+    svc = CloudService(CloudSettings(store=store, broker=None, twin_sync=False, escalation_tick_s=0))
+    try:
+        svc.open()
+    except ServiceError as exc:
+        svc.stop()
+        _fail(str(exc))
+    return svc
+
+
 @aas_app.command("export")
 def export(
     farm: Annotated[list[str], typer.Option("--farm", help="Farm id (repeat for several shells in one file).")],
@@ -52,7 +70,11 @@ def export(
         if preset is not None:
             n = export_from_design(list(farm), _config(preset, None, {}).design_view(), out, fmt, cloud_url)  # type: ignore[arg-type]
         else:
-            n = export_from_store(store, list(farm), out, fmt, cloud_url)  # type: ignore[arg-type]
+            svc = open_service(store)
+            try:
+                n = export_from_store(svc, list(farm), out, fmt, cloud_url)  # type: ignore[arg-type]
+            finally:
+                svc.stop()
     except PackageError as exc:
         _fail(str(exc))
     console.print(f"aas: {n} shell(s) written to {out} ({fmt})", soft_wrap=True, highlight=False)
@@ -70,10 +92,16 @@ def onboard(
     or the nameplate's SerialNumber). A running cloud picks the farms up on its next start.
 
     Exit codes: 0 onboarded; 2 a package or store that cannot be read."""
-    from flocktwin.cloud.aas.package import PackageError, onboard_into_store
+    from flocktwin.cloud.aas.package import PackageError, read_aasx
+    from flocktwin.cloud.aas.package import onboard as onboard_into
 
     try:
-        found = onboard_into_store(store, package)
+        read_aasx(package)  # a bad package fails before a store is made
+        svc = open_service(store, create=True)
+        try:
+            found = onboard_into(svc, package)
+        finally:
+            svc.stop()
     except PackageError as exc:
         _fail(str(exc))
     for f in found:

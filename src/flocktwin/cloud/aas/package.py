@@ -155,44 +155,22 @@ def onboard(svc: Any, path: str | Path) -> list[Onboarded]:
     return found
 
 
-def open_service(store: str, create: bool = False) -> Any:
-    """A CloudService over a store (``create``: a new SQLite file is made), without broker,
-    HTTP or cloud twin (the command line's export and onboarding); PackageError for a
-    store that is not there or cannot be opened."""
-    from flocktwin.cloud.service import CloudService, ServiceError
-    from flocktwin.cloud.settings import CloudSettings
-
-    sqlite = not store.startswith(("postgresql://", "postgres://"))
-    if sqlite and not create and not Path(store.removeprefix("sqlite:///")).is_file():
-        raise PackageError(f"no store at {store!r} (give --store, or --preset to export a blueprint)")
-    svc = CloudService(CloudSettings(store=store, broker=None, twin_sync=False, escalation_tick_s=0))
-    try:
-        svc.open()
-    except ServiceError as exc:
-        svc.stop()
-        raise PackageError(str(exc)) from exc
-    return svc
-
-
-def export_from_store(store: str, farms: list[str], out: str | Path, fmt: Format, cloud_url: str) -> int:
-    """Write the shells of ``farms`` as the store holds them (live values of the last
-    records); the number of shells written. PackageError for an unknown farm."""
+def export_from_store(svc: Any, farms: list[str], out: str | Path, fmt: Format, cloud_url: str) -> int:
+    """Write the shells of ``farms`` as the store of ``svc`` (an opened CloudService) holds
+    them (live values of the last records); the number written. PackageError for an
+    unknown farm."""
     from flocktwin.cloud.aas.build import build
     from flocktwin.cloud.aas.facts import Endpoints, from_service
 
-    svc = open_service(store)
-    try:
-        with svc.engine.connect() as conn:
-            found = []
-            for farm in farms:
-                f = from_service(svc, conn, farm, Endpoints(cloud_url=cloud_url))
-                if f is None:
-                    raise PackageError(f"no farm {farm!r} in the store {store!r}")
-                found.append(build(f))
-        write(found, out, fmt)
-        return len(found)
-    finally:
-        svc.stop()
+    found = []
+    with svc.engine.connect() as conn:
+        for farm in farms:
+            f = from_service(svc, conn, farm, Endpoints(cloud_url=cloud_url))
+            if f is None:
+                raise PackageError(f"no farm {farm!r} in the store {svc.settings.store!r}")
+            found.append(build(f))
+    write(found, out, fmt)
+    return len(found)
 
 
 def export_from_design(farms: list[str], design: HouseDesign, out: str | Path, fmt: Format, cloud_url: str) -> int:
@@ -208,13 +186,3 @@ def export_from_design(farms: list[str], design: HouseDesign, out: str | Path, f
         raise PackageError(str(exc)) from exc
     write([build(from_design(f, design, endpoints=Endpoints(cloud_url=cloud_url))) for f in farms], out, fmt)
     return len(farms)
-
-
-def onboard_into_store(store: str, path: str | Path) -> list[Onboarded]:
-    """:func:`onboard` into the store ``store`` (SQLite path or PostgreSQL URL)."""
-    read_aasx(path)  # a bad package fails before a store is made
-    svc = open_service(store, create=True)
-    try:
-        return onboard(svc, path)
-    finally:
-        svc.stop()
