@@ -89,7 +89,8 @@ def onboard(
 ) -> None:
     """Create (or update) the farms of an AASX package in the cloud's store: each shell's
     TechnicalData becomes its farm's blueprint (the farm id: the specific asset id 'farmId'
-    or the nameplate's SerialNumber). A running cloud picks the farms up on its next start.
+    or the nameplate's SerialNumber). A running cloud on that store shows a new farm at once
+    and a replaced blueprint from its next start; `flocktwin cloud --onboard` does both at once.
 
     Exit codes: 0 onboarded; 2 a package or store that cannot be read."""
     from flocktwin.cloud.aas.package import PackageError, read_aasx
