@@ -333,7 +333,8 @@ def _submodel_op(repo: Repo, sm: dict[str, Any], rest: list[str], q: Any) -> Any
         if op == "$metadata":
             return V.metadata(el)
         if op == "$value":
-            return {el.get("idShort", path): V.value_of(V.shaped(el, level, extent))}
+            v = V.value_of(V.shaped(el, level, extent))
+            return {el["idShort"]: v} if "idShort" in el else v  # a list's items have no idShort
         if op == "$reference":
             return V.reference(sm["id"], chain)
         if op == "$path":
