@@ -172,6 +172,20 @@ def test_api_serves_live_values_and_needs_credentials(env):
     doc = b64(ids.submodel_id("farm-a", "Documentation"))
     att = c.get(f"/api/v3.0/submodels/{doc}/submodel-elements/Document01.DocumentVersion.DigitalFile/attachment")
     assert att.status_code == 200 and json.loads(att.content) == svc.design("farm-a").model_dump(mode="json")
+    # /serialization as AASX and as XML: one shell with its six submodels, valid for aas-core3.0
+    from aas_core3 import verification, xmlization
+
+    q = {"aasIds": b64(ids.shell_id("farm-a"))}
+    x = c.get("/api/v3.0/serialization", params=q, headers={"Accept": "application/xml"})
+    env_xml = xmlization.environment_from_str(x.text)
+    assert len(env_xml.submodels) == 6 and [str(e) for e in verification.verify(env_xml)] == []
+    pk = c.get(
+        "/api/v3.0/serialization", params=q, headers={"Accept": "application/asset-administration-shell-package+xml"}
+    )
+    assert (
+        zipfile.is_zipfile(io.BytesIO(pk.content))
+        and "aasx/data.json" in zipfile.ZipFile(io.BytesIO(pk.content)).namelist()
+    )
     # paging: one shell per page, the cursor leads to the other
     p1 = c.get("/api/v3.0/shells", params={"limit": 1}).json()
     p2 = c.get("/api/v3.0/shells", params={"limit": 1, "cursor": p1["paging_metadata"]["cursor"]}).json()
