@@ -208,9 +208,22 @@ def study(
             " NH3 threshold grid, winter, --seeds seeds (default 3 here); writes pareto.json and pareto.png."
         ),
     ] = False,
+    equipment: Annotated[
+        str | None,
+        typer.Option(
+            help="The equipped comparison instead: presets (comma-separated, e.g. vented,acidifier,hrv,package)"
+            " against --preset, curve_aq and the MPC on each, winter, --seeds seeds (default 3 here);"
+            " writes equipment.json."
+        ),
+    ] = None,
 ) -> None:
     """The reference design's study: by default phase 3, the 42-day closed loop of the RBC,
     the curve controller and the MPC in winter and summer, side by side with Table II."""
+    if equipment is not None:
+        _study_equipment(
+            out, preset, equipment, 2.0 if quick else (days or 42.0), 1 if quick else min(seeds, 3), workers
+        )
+        return
     if pareto:
         _study_pareto(out, preset, 2.0 if quick else (days or 42.0), 1 if quick else min(seeds, 3), quick)
         return
@@ -276,6 +289,34 @@ def study(
     console.print("reference design goal: sync error < 5 %")
     console.print("reference design: 5,400 -> 180 MB/day; our goal <= 18 MB/day for telemetry and events")
     console.print(f"wrote {out / 'bandwidth.json'}")
+
+
+def _study_equipment(out: Path, preset: str, names: str, days: float, n_seeds: int, workers: int) -> None:
+    from flocktwin.study.equipment import run_equipment, summary_lines, write_equipment
+
+    opts = [n.strip() for n in names.split(",") if n.strip()]
+    if not opts:
+        console.print("[red]error:[/red] --equipment: name at least one preset (e.g. package)")
+        raise typer.Exit(2)
+    unknown = [n for n in opts if n not in preset_names()]
+    if unknown:
+        console.print(
+            f"[red]error:[/red] --equipment: no preset {', '.join(unknown)} (presets: {', '.join(preset_names())})"
+        )
+        raise typer.Exit(2)
+    cfgs = {preset: _config(preset, None, {})} | {n: _config(n, None, {}) for n in opts if n != preset}
+    with _progress() as prog:
+        task = prog.add_task("equipment", total=1.0)
+        res = run_equipment(
+            cfgs,
+            seeds=tuple(range(1, n_seeds + 1)),
+            days=days,
+            workers=workers,
+            progress=lambda f: prog.update(task, completed=f),
+        )
+    for line in summary_lines(res):
+        console.print(line, highlight=False, soft_wrap=True)
+    console.print(f"wrote {write_equipment(res, out)}")
 
 
 def _study_pareto(out: Path, preset: str, days: float, n_seeds: int, quick: bool) -> None:

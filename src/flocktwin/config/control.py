@@ -108,6 +108,11 @@ class MpcConfig(_Strict):
         " (heat blown out by tunnel fans; the house is warmed by running less air). 60 (the default) turns it"
         " off: at 14 it cut July heat 16-24 % and cost 8-13 % but lost 1-2 points of TNZ (docs/mpc.md). [d]",
     )
+    two_sensor_gas_rule: bool = Field(
+        True,
+        description="Where a gas has only two sensors and they disagree beyond their datasheet, hold the"
+        " welfare constraint against the higher reading and raise a maintenance event (control/gas_guard.py).",
+    )
     substeps: int = Field(10, ge=1, le=100, description="RK4 substeps per control step for the nominal path. [-]")
     eps: float = Field(
         3e-4,

@@ -110,6 +110,36 @@ class PadConfig(_Strict):
     wetting_time_constant_s: float = Field(240.0, gt=0, le=3600, description="Pad wetting lag. [s]")
 
 
+class LitterTreatmentConfig(_Strict):
+    """A litter acidifier spread before placement (management of the placement sheet).
+
+    Sodium bisulfate (NaHSO4, e.g. PLT): one mole of acid per 120.06 g binds one mole of
+    ammonia as non-volatile ammonium until the acid is used up (docs/testbed.md). Datasheet
+    rates for litter up to a year old: 75-100 lb/1000 ft² (0.37-0.49 kg/m²)."""
+
+    product: Literal["none", "sodium_bisulfate"] = Field("none", description="Acidifier spread before placement.")
+    rate_kg_m2: float = Field(0.49, ge=0, le=3, description="Application rate on the treated area. [kg/m²]")
+    area_fraction: float = Field(
+        1.0, gt=0, le=1, description="Treated share of the floor, from the pad (inlet) end; 1 = whole house. [-]"
+    )
+
+
+class HRVConfig(_Strict):
+    """Air-to-air heat-recovery ventilators (balanced, sensible-only cross-flow cores).
+
+    They are the first stage of minimum ventilation: of the side-wall fans' commanded flow,
+    the HRVs deliver up to their capacity through the core while the house is heated, and
+    the fans the rest. They stand still in tunnel mode and when outdoor air is not colder
+    than the house (no recovery to gain)."""
+
+    count: int = Field(0, ge=0, le=40, description="Units. [-]")
+    flow_m3_s: float = Field(1.4, gt=0, le=10, description="Balanced air flow per unit. [m³/s]")
+    effectiveness: float = Field(
+        0.60, ge=0, le=0.95, description="Sensible effectiveness at rated flow (datasheet). [-]"
+    )
+    power_kw: float = Field(1.1, ge=0, le=10, description="Electric power per unit, both fans. [kW]")
+
+
 class EquipmentConfig(_Strict):
     sidewall_fans: FanGroupConfig = FanGroupConfig(
         count=6, free_air_flow_m3_s=5.2, shutoff_pressure_pa=100.0, power_kw=0.56
@@ -123,6 +153,8 @@ class EquipmentConfig(_Strict):
     tunnel_opening_m2: float = Field(
         70.0, ge=0, le=500, description="Tunnel curtain opening in front of the pads when fully open. [m²]"
     )
+    litter_treatment: LitterTreatmentConfig = LitterTreatmentConfig()
+    hrv: HRVConfig = HRVConfig()
 
 
 class WelfareConfig(_Strict):

@@ -129,6 +129,13 @@ class FloorConfig(_Strict):
     tan_sorption_l_kg: float = Field(
         1.0, ge=0, le=20, description="Linear TAN sorption coefficient on litter (Liu Kf 0.56-4.48). [L/kg]"
     )
+    acid_utilisation: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="Share of a litter acidifier's acid that binds ammonia; the rest meets the litter's other"
+        " bases (1 = the stoichiometric upper bound). [-]",
+    )
     built_up_litter: bool = Field(True, description="Re-used litter carries N from previous flocks.")
     initial_tan_g_m2: float = Field(
         15.0, ge=0, le=200, description="Initial total ammoniacal N in built-up litter. [g N/m²]"
@@ -291,6 +298,9 @@ class AsBuiltConfig(_Strict):
     dark_activity_factor: Range = _range(0.65, 0.85, "Heat production in the dark relative to light. [-]")
     mixing_factor: Range = _range(0.5, 2.0, "Turbulent exchange between zones. [-]")
     co2_outdoor_ppm: Range = _range(415.0, 435.0, "Outdoor CO2 at the site. [ppm]")
+    hrv_effectiveness_factor: Range = _range(
+        0.6, 0.9, "Heat-recovery cores fouled by dust against the datasheet's effectiveness. [-]"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> AsBuiltConfig:

@@ -29,10 +29,12 @@ from flocktwin.config.control import ControlConfig
 from flocktwin.control.base import Controller, ControllerContext, ControllerError
 from flocktwin.control.estimator import TwinEstimator
 from flocktwin.control.fallback import rule_inputs
+from flocktwin.control.gas_guard import GuardEvent, TwoSensorGuard, guards_for
 from flocktwin.control.mpc import MpcSolution, StageData
 from flocktwin.control.plan import Plan
 from flocktwin.control.policy import MpcPolicy, PolicyState
 from flocktwin.interface import Measurements
+from flocktwin.twin import layout as T
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +85,12 @@ class MPCController(Controller):
         self.plan_rejections = []
         self.last_solution: MpcSolution | None = None
         self._unsolved = 0  # consecutive unsolved QPs
+        se = context.design.sensors
+        self.gas_guards: list[TwoSensorGuard] = (
+            guards_for(self.estimator.names, {"nh3_": (se.nh3.accuracy, T.X_NH3), "co2_": (se.co2.accuracy, T.X_CO2)})
+            if self.config.mpc.two_sensor_gas_rule
+            else []
+        )
 
     # -- the parts, for the edge (soft sync, live predictions) and for tests
     @property
@@ -113,6 +121,15 @@ class MPCController(Controller):
     def observe(self, block: Measurements) -> None:
         self.estimator.observe(block)
         self.state.w_last = self.estimator.w_last
+        for g in self.gas_guards:
+            cols = [block.names.index(c) for c in g.channels if c in block.names]
+            if len(cols) == 2 and block.values.shape[0]:
+                g.observe(block.t, block.values[:, cols])
+
+    @property
+    def maintenance_events(self) -> list[GuardEvent]:
+        """The gas guards' events, in time order (for the edge's outbox and for audits)."""
+        return sorted((e for g in self.gas_guards for e in g.events), key=lambda e: e.t_s)
 
     def receive_plan(self, plan: Plan) -> bool:
         """Accept a cloud plan if it is well formed; a bad plan is refused with a reason."""
@@ -140,6 +157,8 @@ class MPCController(Controller):
             vals = np.array([[y[n] for n in names]])
             self.observe(Measurements(names=tuple(names), t=np.array([t_s]), values=vals))
         x0 = self.estimator.state
+        for g in self.gas_guards:  # two sensors of a gas that disagree: the higher one binds
+            x0 = g.bound(x0)
         d, _Xn, plan_used = self.stage_data(t_s, x0)
         sol = self.policy.solve(d, x0, self.state)
         self.last_solution = sol

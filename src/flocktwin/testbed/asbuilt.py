@@ -96,6 +96,7 @@ def draw_as_built(cfg: HouseConfig, house_rng: np.random.Generator, flock_rng: n
             "pads": eq.pads.model_copy(
                 update={"saturation_efficiency": eq.pads.saturation_efficiency * d["pad_efficiency_factor"]}
             ),
+            "hrv": eq.hrv.model_copy(update={"effectiveness": eq.hrv.effectiveness * d["hrv_effectiveness_factor"]}),
         }
     )
     flock = fk.model_copy(

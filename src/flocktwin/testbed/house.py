@@ -375,7 +375,7 @@ class Oracle:
         water = float(np.sum(P.rho * P.zone_volume * Z[L.HW] + Z[L.LW]))
         co2 = float(np.sum(P.zone_volume * Z[L.CO2] * 1e-6))
         nh3 = float(np.sum(P.zone_volume * Z[L.NH3] * 1e-6))
-        litter_n = float(np.sum(Z[L.UN] + Z[L.TN]))
+        litter_n = float(np.sum(Z[L.UN] + Z[L.TN] + Z[L.BN]))
         return {"energy_j": energy, "water_kg": water, "co2_m3": co2, "nh3_m3": nh3, "litter_n_kg": litter_n}
 
     def balances(self) -> dict[str, float]:

@@ -40,6 +40,7 @@ from flocktwin.testbed.layout import (
     B_W_COMB,
     B_W_LITTER_IN,
     B_W_VENT,
+    BN,
     CO2,
     F_DRIFT,
     F_DROPOUT,
@@ -257,11 +258,24 @@ def run_kernel(
             pos[a] += d
         G[G_PAD_WET] += (pos[A_PAD] - G[G_PAD_WET]) * min(dt / P.pad_tau, 1.0)
 
+        # --- heat-recovery ventilators: the first stage of minimum ventilation while the
+        # house is heated; the side-wall fans deliver the rest of the commanded flow
+        q_hrv = 0.0
+        sw_run = pos[A_SW]
+        t_house = 0.0
+        for z in range(nz):
+            t_house += Z[TA, z] / nz
+        if P.hrv_q > 0.0 and pos[A_TU] <= 0.0 and t_out < t_house - 1.0 and pos[A_SW] > 0.0:
+            q_fans = P.sw_n * P.sw_q0
+            q_hrv = min(pos[A_SW] * q_fans, P.hrv_q)
+            sw_run = max(pos[A_SW] - q_hrv / q_fans, 0.0)
+        t_hrv = t_out + P.hrv_eff * (t_house - t_out)
+
         # --- airflow network (re-solved only when an actuator moved)
-        if fc[FC_VALID] == 0.0 or fc[FC_SW] != pos[A_SW] or fc[FC_TU] != pos[A_TU] or fc[FC_IN] != pos[A_IN]:
+        if fc[FC_VALID] == 0.0 or fc[FC_SW] != sw_run or fc[FC_TU] != pos[A_TU] or fc[FC_IN] != pos[A_IN]:
             tun_open = P.tunnel_open * min(1.0, 1.25 * pos[A_TU])
             dp, qsw, qtu, qside, qtun = ventilation_state(
-                pos[A_SW],
+                sw_run,
                 P.sw_n,
                 P.sw_q0,
                 P.sw_dps,
@@ -277,7 +291,7 @@ def run_kernel(
                 P.pad_k,
                 rho,
             )
-            fc[FC_SW] = pos[A_SW]
+            fc[FC_SW] = sw_run
             fc[FC_TU] = pos[A_TU]
             fc[FC_IN] = pos[A_IN]
             fc[FC_DP] = dp
@@ -295,9 +309,11 @@ def run_kernel(
         qnat = 0.0
         if dp_wind > dp:
             qnat = P.leak_cda * np.sqrt(2.0 * (dp_wind - dp) / rho)
-        fan_kw = fan_group_power(pos[A_SW], P.sw_n, P.sw_kw, P.sw_min) + fan_group_power(
+        fan_kw = fan_group_power(sw_run, P.sw_n, P.sw_kw, P.sw_min) + fan_group_power(
             pos[A_TU], P.tu_n, P.tu_kw, P.tu_min
         )
+        if q_hrv > 0.0:
+            fan_kw += P.hrv_kw * q_hrv / P.hrv_q
 
         refresh = (int(t / dt + 0.5) % SLOW_EVERY) == 0 or slow[SL_AEXP, 0] == 0.0
 
@@ -425,6 +441,12 @@ def run_kernel(
             advW = in_side * w_out + Fa[z] * left_W - Fa[z + 1] * rW - ex * Z[HW, z]
             advC = in_side * P.co2_out + Fa[z] * left_C - Fa[z + 1] * rC - ex * Z[CO2, z]
             advN = Fa[z] * left_N - Fa[z + 1] * rN - ex * Z[NH3, z]
+            if q_hrv > 0.0:  # balanced: supply preheated in the cores, the same flow exhausted
+                qz = q_hrv / nz
+                advT += qz * (t_hrv - ta)
+                advW += qz * (w_out - Z[HW, z])
+                advC += qz * (P.co2_out - Z[CO2, z])
+                advN -= qz * Z[NH3, z]
             mixT = 0.0
             mixW = 0.0
             mixC = 0.0
@@ -463,7 +485,12 @@ def run_kernel(
             dZ[LW, z] = water_in - evap
             dZ[LD, z] = zfeed * P.manure_dm_per_feed
             dZ[UN, z] = URIC_SHARE * n_ex - ku * Z[UN, z]
-            dZ[TN, z] = ku * Z[UN, z] - jn * (M_N / M_NH3)
+            # a litter acidifier binds TAN as non-volatile ammonium until its acid is spent
+            bind = 0.0
+            if Z[BN, z] < P.acid_cap[z]:
+                bind = min(P.k_bind * Z[TN, z], (P.acid_cap[z] - Z[BN, z]) / dt)
+            dZ[TN, z] = ku * Z[UN, z] - jn * (M_N / M_NH3) - bind
+            dZ[BN, z] = bind
 
             # boundary fluxes for the conservation checks
             bal[B_E_VENT] += dt * rho_cp * (advT)

@@ -7,8 +7,8 @@ importing numba-compiled code.
 from __future__ import annotations
 
 # Zone state rows (array shape (NZS, n_zones))
-TA, TC, TW, TL, TG, HW, CO2, NH3, LW, UN, TN, LD, OCC = range(13)
-NZS = 13
+TA, TC, TW, TL, TG, HW, CO2, NH3, LW, UN, TN, LD, BN, OCC = range(14)
+NZS = 14
 ZONE_STATE_NAMES = (
     "t_air_c",
     "t_ceiling_c",
@@ -22,6 +22,7 @@ ZONE_STATE_NAMES = (
     "uric_n_kg",
     "tan_kg",
     "litter_dry_kg",
+    "bound_n_kg",
     "occupancy",
 )
 

@@ -79,6 +79,11 @@ class KernelParams(NamedTuple):
     lhv: float
     heater_eff: float  # heat delivered per unit of fuel LHV [-]
     heater_products: float  # 1: combustion CO2 and water stay in the house, 0: vented [-]
+    hrv_q: float  # heat-recovery ventilators' balanced flow, all units [m³/s]
+    hrv_eff: float  # their sensible effectiveness as built [-]
+    hrv_kw: float  # their electric power at full flow, all units [kW]
+    acid_cap: np.ndarray  # per zone: ammoniacal N the acidifier can bind [kg N]
+    k_bind: float  # rate at which the acid binds the litter's TAN [1/s]
     act_rate: np.ndarray  # fraction/s
     birds_placed: float
     heat_scale: float
@@ -122,6 +127,21 @@ class KernelParams(NamedTuple):
     sensor_hi: np.ndarray
     sample_every: int
     log_every: int
+
+
+# Sodium bisulfate: one mole of H+ (pKa of HSO4- 1.99) per 120.06 g binds one mole of NH3
+# as NH4+; 14.007 g N per mole.
+ACID_N_PER_KG = {"none": 0.0, "sodium_bisulfate": 14.007 / 120.06}
+ACID_BINDING_PER_S = 1.0 / 600.0  # dissolved acid meets NH3 in the litter water within minutes
+
+
+def acid_capacity(treat, nz: int, zone_floor: float, utilisation: float) -> np.ndarray:
+    """Ammoniacal N the acidifier can bind, per zone, from the pad end. [kg N]
+
+    treat: the placement sheet's ``LitterTreatmentConfig``; zone_floor [m²]; utilisation:
+    share of the acid that meets ammonia rather than the litter's other bases [-]."""
+    share = np.clip(treat.area_fraction * nz - np.arange(nz), 0.0, 1.0)
+    return ACID_N_PER_KG[treat.product] * treat.rate_kg_m2 * zone_floor * share * utilisation
 
 
 N_EXCRETED_PER_FEED = 0.034 * 0.45  # 3.4 % N in feed (21 % CP), 55 % retained
@@ -310,6 +330,11 @@ def build_params(
         lhv=heaters.fuel_lhv_mj_kg * 1e6,
         heater_eff=heaters.efficiency,
         heater_products=0.0 if heaters.vented else 1.0,
+        hrv_q=eq.hrv.count * eq.hrv.flow_m3_s,
+        hrv_eff=eq.hrv.effectiveness,
+        hrv_kw=eq.hrv.count * eq.hrv.power_kw,
+        acid_cap=acid_capacity(eq.litter_treatment, nz, zone_floor, fl.acid_utilisation),
+        k_bind=ACID_BINDING_PER_S,
         act_rate=act_rate,
         birds_placed=float(fk.birds_placed),
         heat_scale=fk.heat_scale,

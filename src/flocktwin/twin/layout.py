@@ -64,7 +64,11 @@ GROUP_PREFIX = ("temp_", "rh_", "co2_", "nh3_")
 ) = range(24)
 P_TABLE = 24
 N_TABLE = 71  # daily Ross weight table, days 0..70 [kg]
-NP = P_TABLE + N_TABLE
+# heat-recovery ventilators after the table (appended so that earlier indices keep their place):
+# balanced flow through the cores [m³/s] and their sensible effectiveness [-]
+P_HRV_Q = P_TABLE + N_TABLE
+P_HRV_EFF = P_HRV_Q + 1
+NP = P_HRV_EFF + 1
 PARAM_NAMES = (
     "c_air_j_k",
     "c_struct_j_k",

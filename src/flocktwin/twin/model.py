@@ -46,6 +46,7 @@ from flocktwin.twin.layout import (
     P_HEAT_CO2,
     P_HEAT_EFF,
     P_HEAT_H2O,
+    P_HRV_Q,
     P_LAT,
     P_PAD_ETA,
     P_PATM,
@@ -87,7 +88,7 @@ from flocktwin.twin.layout import (
     Y_T,
 )
 from flocktwin.twin.residual.kernel import has_residual, residual_add_f, residual_add_jacobians, residual_add_jx
-from flocktwin.twin.terms import CO2_HOUSE_M3_H_HPU, CP_OVER_HFG_G, LATENT_J_G, _bio, flows
+from flocktwin.twin.terms import CO2_HOUSE_M3_H_HPU, CP_OVER_HFG_G, LATENT_J_G, _bio, flows, hrv_recovery
 
 __all__ = ["CO2_HOUSE_M3_H_HPU", "CP_OVER_HFG_G", "LATENT_J_G", "flows"]
 
@@ -123,6 +124,8 @@ def f_into(t, x, u, w, p, dx):
     q_sa = p[P_GSA] * (x[X_TW] - x[X_TA])
     q_f = p[P_GF] * (p[P_TG] - x[X_TA])
     dx[X_TA] = (q_met + q_vent + q_heat + q_sa + q_f) / p[P_CA]
+    if p[P_HRV_Q] > 0.0:  # a separate term, so that a house without HRVs computes as before
+        dx[X_TA] += hrv_recovery(x, u, w, p)[0] / p[P_CA]
     dx[X_TW] = (x[X_UA] * p[P_GOS] * (w[W_TOUT] - x[X_TW]) + p[P_SOL] * w[W_GHI] - q_sa) / p[P_CW]
     V = p[P_V]
     # combustion products follow the heat delivered (a derated heater burns less fuel)
@@ -185,6 +188,10 @@ def _jacobian_x_physics(x, u, w, p, A):
     A[X_W, X_M] = th * nb * dhpa_dm * lat * kl
     A[X_W, X_MET] = nb * hpa * lat * kl
     A[X_W, X_GW] = 1.0 / (p[P_RHO] * V)
+    if p[P_HRV_Q] > 0.0:
+        _, d_ta, _, _, d_ve = hrv_recovery(x, u, w, p)
+        A[X_TA, X_TA] += d_ta / ca
+        A[X_TA, X_VE] += d_ve / ca
 
 
 @njit(cache=True)
@@ -209,6 +216,10 @@ def jacobians(t, x, u, w, p):
     E[X_TA, W_TWB] = rcp * qtu * pad / ca
     E[X_TA, W_ACT] = th * nb * hpa * sens / max(w[W_ACT], 1e-9) / ca
     E[X_TA, W_AGE] = -th * p[P_BIRDS] * p[P_SURV] * hpa * sens / ca if nb > 0 else 0.0
+    if p[P_HRV_Q] > 0.0:
+        _, _, d_tout, d_usw, _ = hrv_recovery(x, u, w, p)
+        E[X_TA, W_TOUT] += d_tout / ca
+        B[X_TA, U_SW] += d_usw / ca
     E[X_TW, W_TOUT] = x[X_UA] * p[P_GOS] / cw
     E[X_TW, W_GHI] = p[P_SOL] / cw
     k = CO2_HOUSE_M3_H_HPU / 3600.0 / 1000.0 * 1e6 / V

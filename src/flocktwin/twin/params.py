@@ -95,9 +95,15 @@ def nominal_params(design: HouseDesign, t_ground_c: float = 15.0, pressure_pa: f
     p[T.P_RHO_NH3] = pressure_pa * 17.031e-3 / (8.314462618 * 293.15)
     p[T.P_SURV] = 0.0007  # ~3 % mortality over 42 days
     p[T.P_LAT] = 1.0  # multiplier on CIGR house-level moisture (calibrated)
-    p[T.P_TABLE :] = ross_weight_table()
+    p[T.P_TABLE : T.P_TABLE + T.N_TABLE] = ross_weight_table()
+    hrv = eq.hrv
+    p[T.P_HRV_Q] = hrv.count * hrv.flow_m3_s
+    p[T.P_HRV_EFF] = hrv.effectiveness
     return p
 
 
 def param_dict(p: np.ndarray) -> dict[str, float]:
-    return {n: float(p[i]) for i, n in enumerate(T.PARAM_NAMES)}
+    out = {n: float(p[i]) for i, n in enumerate(T.PARAM_NAMES)}
+    out["hrv_flow_m3_s"] = float(p[T.P_HRV_Q])
+    out["hrv_effectiveness"] = float(p[T.P_HRV_EFF])
+    return out
