@@ -99,8 +99,10 @@ def test_an_activity_drop_is_found_and_heaters_alone_raise_nothing():
     for seed in (1, 2, 3):
         assert anomaly.activity_drop(_stats(140, seed=seed), p) == [], seed  # the heaters' swing is fitted
         (ep,) = det.climate(_stats(140, drop_at=90.0, seed=seed))["ACTIVITY_DROP"]
-        # -30 % of the birds' share is ~4 floors (8 % each) below: past h = 6 within 3 h
-        assert 90.0 * H < ep.t_raise <= 93.0 * H
+        # -30 % of the birds' share (about 70 % of the house's CO2 here) is ~3 floors of 8 % below
+        # the prediction, 2 after the allowance k = 1: past h = 8 on the 4th hour
+        assert 90.0 * H < ep.t_raise <= 94.0 * H
+        assert abs(ep.t_onset - 90.0 * H) <= H
 
 
 def test_mortality_spike_and_sustained_rise():

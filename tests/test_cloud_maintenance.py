@@ -52,3 +52,55 @@ def test_hinge_fit_recovers_rate_and_onset():
     k = np.arange(30, dtype=float)
     rate, onset = hinge_fit(0.3 + 0.07 * np.maximum(0.0, k - 12))
     assert rate == pytest.approx(0.07, abs=1e-9) and onset == 12
+
+
+# ----------------------------------------------------------------------------- fan performance
+def _fan_hours(f_of_h, hours=60, seed=0):
+    """Hourly means of a house with one side-wall fan of the blueprint's six running (a whole
+    fan: the linear curve Q = f Q0 (1 - dp/dp_shut), no trim) against its inlets (orifices,
+    no leakage) at a wandering opening; the static pressure solved by this test's own
+    bisection of f Q_fan(dp) = Cd A sqrt(2 dp / rho)."""
+    from flocktwin.config import load_preset
+
+    eq = load_preset("default").design_view().equipment
+    sw, inl = eq.sidewall_fans, eq.inlets
+    rng = np.random.default_rng(seed)
+    out = []
+    for h in range(hours):
+        f = f_of_h(h + 1)
+        opening = 0.45 + 0.05 * np.sin(2 * np.pi * h / 24) + rng.normal(0, 0.01)
+        cda = opening * inl.count * inl.area_each_m2 * inl.discharge_coefficient
+        lo, hi = 0.0, sw.shutoff_pressure_pa
+        for _ in range(80):
+            dp = 0.5 * (lo + hi)
+            q_fan = f * sw.free_air_flow_m3_s * (1.0 - dp / sw.shutoff_pressure_pa)
+            lo, hi = (dp, hi) if q_fan > cda * np.sqrt(2.0 * dp / 1.2) else (lo, dp)
+        sig = {"static_pressure": {"mean": dp}, "pos_fan_sidewall": {"mean": 100.0 / sw.count},
+               "pos_fan_tunnel": {"mean": 0.0}, "pos_inlet": {"mean": 100.0 * opening}}  # fmt: skip
+        out.append({"t": 3600.0 * (h + 1), "signals": sig})
+    return out
+
+
+def test_fan_theta_is_the_delivered_share_of_the_datasheet():
+    from flocktwin.cloud.maintenance import fan_theta
+    from flocktwin.config import load_preset
+
+    design = load_preset("default").design_view()
+    for f in (1.0, 0.85, 0.6):
+        _, th = fan_theta(_fan_hours(lambda h, f=f: f, hours=5), design)
+        np.testing.assert_allclose(th, f, rtol=1e-9)  # the balance inverted: exact up to the bisection
+
+
+def test_a_fan_derate_is_found_with_its_size_and_a_steady_house_is_not():
+    from flocktwin.cloud.maintenance import fan_derate
+    from flocktwin.config import load_preset
+
+    design = load_preset("default").design_view()
+    twin = [{"t": 3600.0 * h, "state": {"theta_vent": 0.9}} for h in range(1, 61)]
+    found = fan_derate(_fan_hours(lambda h: 1.0 if h <= 36 else 0.8), design, twin)
+    assert found is not None
+    # three hours below 90 % of the reference: the third derated hour ends at 39 h
+    assert found.t_detect == 39 * 3600.0
+    assert found.derate == pytest.approx(0.2, abs=1e-9) and found.twin_theta_vent == 0.9
+    assert fan_derate(_fan_hours(lambda h: 1.0), design) is None
+    assert fan_derate(_fan_hours(lambda h: 1.0 if h <= 36 else 0.95), design) is None  # 5 %: within the 10 %

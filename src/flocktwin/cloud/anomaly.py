@@ -69,8 +69,10 @@ class CusumConfig:
     z_min: float = 0.0  # the hour that raises must itself be this far out [spreads]
 
 
-NH3_RISE = CusumConfig(floor=0.75, z_min=4.5)  # ppm: half the NH3 sensors' accuracy
-ACTIVITY_DROP = CusumConfig(floor=0.08, direction=-1, relative=True)  # 8 % of the predicted production
+# chosen on testbed seeds 1-3 (a clean house, an NH3 leak and an activity drop each, 4 days
+# from day 10): the floor is half the NH3 sensors' accuracy [ppm]
+NH3_RISE = CusumConfig(k=0.5, floor=0.75, z_min=4.5)
+ACTIVITY_DROP = CusumConfig(h=8.0, floor=0.08, direction=-1, relative=True)  # 8 % of the predicted production
 
 
 @dataclass(frozen=True)
