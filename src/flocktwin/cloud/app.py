@@ -38,6 +38,7 @@ def _wants_html(request: Request) -> bool:
 def create_app(svc: Any) -> FastAPI:
     from flocktwin.cloud.aas.api import router as aas_router
     from flocktwin.cloud.api.routes import router
+    from flocktwin.cloud.apidocs import router as apidocs
     from flocktwin.cloud.dashboard import router as dashboard
 
     app = FastAPI(
@@ -45,11 +46,14 @@ def create_app(svc: Any) -> FastAPI:
         version="1",
         description="Farms, their current state and history, flocks, alerts, plans and scenarios.",
         default_response_class=SafeJSONResponse,
+        docs_url=None,  # FastAPI's /docs and /redoc load from a CDN; apidocs serves /docs from the package
+        redoc_url=None,
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.service = svc
     app.include_router(router, prefix=API)
     app.include_router(dashboard)
+    app.include_router(apidocs)
     app.include_router(aas_router, prefix="/api/v3.0")
 
     @app.exception_handler(AuthError)
