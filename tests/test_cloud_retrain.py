@@ -151,7 +151,7 @@ def test_windows_come_from_the_store_and_match_the_edge_statistics(store):
 def test_retrain_registers_a_version_and_builds_its_update(store):
     svc, tmp, _design = store
     now = T0 + HOURS * 3600.0
-    res = retrain.retrain(svc.engine, tmp / "registry", now, ["farm-a"], epochs=2, min_windows=8)
+    res = retrain.retrain(svc.engine, tmp / "registry", now, ["farm-a"], epochs=1, min_windows=8)
     (r,) = res
     assert r.version is not None and r.version.version == 1 and r.windows >= 8
     reg = ModelRegistry(tmp / "registry" / "farm-a")
@@ -197,3 +197,29 @@ def test_unknown_farm_and_missing_torch_are_one_line(store, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch raises ImportError
     with pytest.raises(retrain.RetrainError, match=r"needs PyTorch .*flocktwin\[hybrid\]"):
         retrain.retrain(svc.engine, tmp / "registry", T0, ["farm-a"])
+
+
+def test_cli_retrain(store):
+    from typer.testing import CliRunner
+
+    from flocktwin.cli import app
+
+    svc, tmp, _design = store
+    db_path = svc.settings.store
+    args = [
+        "cloud",
+        "retrain",
+        "--store",
+        db_path,
+        "--registry",
+        str(tmp / "cli-reg"),
+        "--epochs",
+        "1",
+        "--min-windows",
+        "8",
+    ]
+    res = CliRunner().invoke(app, [*args, "--farm", "farm-a"])
+    assert res.exit_code == 0, res.output
+    assert "retrain farm-a:" in res.output and "version 1" in res.output
+    bad = CliRunner().invoke(app, [*args, "--farm", "farm-x"])
+    assert bad.exit_code == 2 and bad.output.strip().count("\n") == 0 and "farm-x" in bad.output

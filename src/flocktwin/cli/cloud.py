@@ -56,8 +56,13 @@ def start_service(settings, admin_pw: str | None, listen_given: bool, default_de
     return svc
 
 
-@app.command()
+cloud_app = typer.Typer(help="The cloud service; 'retrain' trains and registers residual versions from its store.")
+app.add_typer(cloud_app, name="cloud")
+
+
+@cloud_app.callback(invoke_without_command=True)
 def cloud(
+    ctx: typer.Context,
     broker: Annotated[
         str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
     ] = "127.0.0.1:1883",
@@ -104,6 +109,8 @@ def cloud(
     0 a clean run;
     1 the store failed during the run, or no broker was reached;
     2 a store that cannot be opened, bad settings, a taken --listen or --embedded-broker port."""
+    if ctx.invoked_subcommand is not None:
+        return
     import time
 
     from flocktwin.cloud.settings import SettingsError, load_settings
@@ -192,6 +199,38 @@ def cloud(
         raise typer.Exit(1)
 
 
+@cloud_app.command("retrain")
+def cloud_retrain(
+    store: Annotated[str, typer.Option(help="SQLite path or postgresql://… URL of the cloud store.")],
+    farm: Annotated[list[str] | None, typer.Option(help="Farm id (repeat for several); default: every farm.")] = None,
+    registry: Annotated[Path, typer.Option(help="Folder of the model registry (one sub-folder per farm).")] = Path(
+        "flocktwin-models"
+    ),
+    days: Annotated[float, typer.Option(help="Days of records before each farm's last one. [d]")] = 7.0,
+    epochs: Annotated[int, typer.Option(help="Training epochs at most (early stopping on validation days).")] = 100,
+    seed: Annotated[int, typer.Option(help="Seed of the training.")] = 0,
+    min_windows: Annotated[int, typer.Option(help="Fewest 1-h windows per blueprint to train on.")] = 12,
+) -> None:
+    """Train the residual on what the store holds (twin snapshots, door histories) and
+    register a version per farm; prints each version and its validation scores. The
+    running service sends it to the edge (weekly with settings.model_registry).
+
+    Exit codes: 0 done; 2 a bad store, an unknown farm, too little data, or no PyTorch."""
+    from flocktwin.cloud.retrain import RetrainError, retrain_store
+
+    try:
+        results = retrain_store(store, registry, farm, days=days, epochs=epochs, seed=seed, min_windows=min_windows)
+    except RetrainError as exc:
+        console.print(f"[red]error:[/red] {exc}", soft_wrap=True)
+        raise typer.Exit(2) from exc
+    for r in results:
+        v = r.version
+        what = f"version {v.version}, data {v.data_from} .. {v.data_to}, {v.scores}" if v else f"none: {r.reason}"
+        console.print(f"retrain {r.farm}: {r.windows} windows; {what}", soft_wrap=True, highlight=False)
+    if not any(r.version for r in results):
+        raise typer.Exit(2)
+
+
 # ----------------------------------------------------------------------------- demo
 FARMS = ("farm-north", "farm-east", "farm-south")
 
@@ -230,9 +269,7 @@ def demo(
     speed: Annotated[float, typer.Option(help="Simulated seconds per wall second of every house.")] = 360.0,
     hours: Annotated[float, typer.Option(help="Simulated hours each edge runs.")] = 24.0 * 7,
     duration: Annotated[float, typer.Option(help="Wall seconds to run (0 = until interrupted).")] = 0.0,
-    store: Annotated[
-        Path | None, typer.Option(help="SQLite store (default: a new one in a temporary folder).")
-    ] = None,
+    store: Annotated[Path | None, typer.Option(help="SQLite store (default: a new one in a temporary folder).")] = None,
     broker_port: Annotated[int, typer.Option(help="Port of the embedded MQTT broker (0: any free one).")] = 0,
 ) -> None:
     """The whole chain on this machine: an embedded MQTT broker, the cloud service (API,

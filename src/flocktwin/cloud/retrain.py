@@ -291,6 +291,29 @@ def retrain(
     return out
 
 
+def retrain_store(
+    store: str, registry_root: str | Path, farm_ids: Sequence[str] | None = None, **kw: object
+) -> list[FarmResult]:
+    """:func:`retrain` on the store at ``store`` (a path or URL), now = the machine's clock;
+    a store that cannot be opened is a :class:`RetrainError`."""
+    import time
+
+    from flocktwin.cloud.store import StoreError, check_store
+
+    try:
+        check_store(store)
+    except StoreError as exc:
+        raise RetrainError(str(exc)) from exc
+    engine = db.make_engine(store)
+    try:
+        with engine.connect() as conn:
+            if not sa.inspect(conn).has_table("records"):
+                raise RetrainError(f"{store} holds no cloud records (run 'flocktwin cloud' on it first)")
+        return retrain(engine, registry_root, time.time(), farm_ids, **kw)  # type: ignore[arg-type]
+    finally:
+        engine.dispose()
+
+
 @dataclass
 class RetrainSchedule:
     """Weekly (``every_s``) retraining on an injected clock: due when no run has happened
