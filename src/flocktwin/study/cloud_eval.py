@@ -164,15 +164,15 @@ def _design(preset: str = "default") -> Any:
 def _score(episodes: dict[str, list[Any]], t_onset_s: float | None, code: str | None) -> dict[str, Any]:
     """Detections and false alarms of one run: an alarm of the injected code raised within
     MATCH_H after the onset is the detection; every other alarm is false."""
-    hit, false = None, 0
+    hit, false = None, {c: 0 for c in episodes}
     for c, eps in episodes.items():
         for ep in eps:
             ok = c == code and t_onset_s is not None and t_onset_s <= ep.t_raise <= t_onset_s + 3600.0 * MATCH_H
             if ok and hit is None:
                 hit = ep
             elif not ok:
-                false += 1
-    return {"hit": hit, "false": false}
+                false[c] += 1
+    return {"hit": hit, "false": sum(false.values()), "false_by_code": false}
 
 
 def evaluate_anomaly(
@@ -190,6 +190,7 @@ def evaluate_anomaly(
     per, farm_days = [], 0.0
     by_kind: dict[str, dict[str, list[float]]] = {}
     false_total = 0
+    false_by: dict[str, int] = {}
     for r in range(runs + clean):
         kind = None if r >= runs else ("nh3_leak", "activity_drop")[r % 2]
         inj = None
@@ -202,7 +203,9 @@ def evaluate_anomaly(
         sc = _score(eps, onset, CLIMATE_KINDS.get(kind or ""))
         farm_days += days
         false_total += sc["false"]
-        row: dict[str, Any] = {"seed": seed + r, "kind": kind or "clean", "false_alarms": sc["false"]}
+        for c, n in sc["false_by_code"].items():
+            false_by[c] = false_by.get(c, 0) + n
+        row: dict[str, Any] = {"seed": seed + r, "kind": kind or "clean", "false_alarms": sc["false_by_code"]}
         if inj is not None:
             row.update(start_h=inj.start_h, magnitude=inj.magnitude, detected=sc["hit"] is not None)
             k = by_kind.setdefault(kind or "", {"n": [], "delay_h": []})
@@ -211,8 +214,9 @@ def evaluate_anomaly(
                 row["delay_h"] = (sc["hit"].t_raise - onset) / 3600.0
                 k["delay_h"].append(row["delay_h"])
         per.append(row)
-    # mortality on drawn sheets
+    # mortality on drawn sheets, beside the MORTALITY_SPIKE rule's own test on the same sheets
     m_hits, m_false, m_delay, m_n = 0, 0, [], 100
+    r_hits, r_false = 0, 0
     for i in range(2 * m_n):
         spike = {int(rng.integers(10, 41)): float(rng.uniform(0.001, 0.005))} if i < m_n else {}
         sheet = daily_mortality(rng, 42, 25000, spike)
@@ -223,6 +227,10 @@ def evaluate_anomaly(
         m_false += len(found) - (1 if hit else 0)
         if hit:
             m_delay.append(float(hit[0].day - day))
+        rule = _rule_spike_days(sheet, 25000)
+        r_hit = day is not None and any(day <= d <= day + 2 for d in rule)
+        r_hits += r_hit
+        r_false += len(rule) - (1 if r_hit else 0)
 
     def _sum(k: str) -> dict[str, Any]:
         d = by_kind.get(k, {"n": [], "delay_h": []})
@@ -239,6 +247,7 @@ def evaluate_anomaly(
         "nh3_rise": _sum("nh3_leak"),
         "activity_drop": _sum("activity_drop"),
         "climate_false_alarms": false_total,
+        "false_alarms_by_code": false_by,
         "climate_farm_days": farm_days,
         "false_alarms_per_farm_day": false_total / farm_days if farm_days else float("nan"),
         "climate_precision": detected / (detected + false_total) if detected + false_total else float("nan"),
@@ -250,9 +259,27 @@ def evaluate_anomaly(
             "false_alarms_per_flock_day": m_false / (2 * m_n * 42),
             "precision": m_hits / (m_hits + m_false) if m_hits + m_false else float("nan"),
             "delay_d_median": float(np.median(m_delay)) if m_delay else float("nan"),
+            "rule_recall": r_hits / m_n,
+            "rule_false_alarms": r_false,
+            "rule_precision": r_hits / (r_hits + r_false) if r_hits + r_false else float("nan"),
         },
         "per_run": per,
     }
+
+
+def _rule_spike_days(sheet: list[dict[str, Any]], birds: int) -> list[int]:
+    """The days the MORTALITY_SPIKE rule (``rules.mortality_spike``) flags on a sheet."""
+    from flocktwin.cloud.rules import SPIKE_FACTOR, SPIKE_FRACTION
+
+    by = {int(d["day"]): int(d["mortality"]) + int(d["culls"]) for d in sheet}
+    out, alive = [], birds
+    for day in sorted(by):
+        before = [by.get(k, 0) for k in range(max(day - 7, 0), day)]
+        base = float(np.median(before)) if before else 0.0
+        if by[day] > SPIKE_FRACTION * alive and by[day] > SPIKE_FACTOR * base:
+            out.append(day)
+        alive -= by[day]
+    return out
 
 
 def evaluate_fan(runs: int = 4, clean: int = 2, seed: int = 1, days: float = 3.0, start_day: float = 10.0) -> dict:
