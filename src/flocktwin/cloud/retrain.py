@@ -244,6 +244,8 @@ def retrain(
     with engine.connect() as conn:
         ids = list(farm_ids) if farm_ids else connected_farms(conn)
         known = set(connected_farms(conn))
+        if not ids:
+            raise RetrainError("no farm in the store has edge twin snapshots (stream 'twin')")
         missing = [f for f in ids if f not in known]
         if missing:
             raise RetrainError(f"no edge twin snapshots in the store for farm(s) {', '.join(missing)}")
