@@ -300,12 +300,13 @@ def plot_transfer(report: dict, path: Path) -> None:
         ax.set_ylabel(f"RMSE [{UNITS[v]}]")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=8, frameon=False)
     fig.suptitle(
         f"Transfer {meta['source']['preset']} -> {meta['target']['preset']} (seed {meta['seed']}, unseen flock of B)",
         fontsize=10,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
