@@ -104,3 +104,45 @@ def test_a_fan_derate_is_found_with_its_size_and_a_steady_house_is_not():
     assert found.derate == pytest.approx(0.2, abs=1e-9) and found.twin_theta_vent == 0.9
     assert fan_derate(_fan_hours(lambda h: 1.0), design) is None
     assert fan_derate(_fan_hours(lambda h: 1.0 if h <= 36 else 0.95), design) is None  # 5 %: within the 10 %
+
+
+def test_findings_become_maintenance_alerts_listed_by_the_api(tmp_path):
+    """A derate in the stored hourly statistics: the hourly analytics raise FAN_DERATE once
+    (evaluated at every hour), and GET /farms/{farm}/maintenance lists it, to its tenant only."""
+    import httpx
+
+    from flocktwin.cloud import rules
+    from flocktwin.cloud.auth import Role
+    from flocktwin.edge.protocol import HourlyStats, SignalStats
+    from test_cloud_support import DAY0, make_service
+
+    svc = make_service(str(tmp_path / "m.db"))
+    hours = _fan_hours(lambda h: 1.0 if h <= 36 else 0.8)
+    recs = [
+        HourlyStats(farm="farm-a", stream="stats", seq=k, t=DAY0 + r["t"], t_start=DAY0 + r["t"] - 3600.0,
+                    signals={n: SignalStats(mean=s["mean"], var=0.0, min=s["mean"], max=s["mean"], p90=s["mean"],
+                                            n=3600) for n, s in r["signals"].items()})
+        for k, r in enumerate(hours)
+    ]  # fmt: skip
+    assert svc.ingest_many(recs) == len(recs)
+    with svc.tx() as conn:
+        raised = [a for r in hours for a in rules.analytics_hour(conn, "farm-a", svc.design("farm-a"), DAY0 + r["t"])]
+    assert len(raised) == 1  # once, at 39 h, though every later hour still finds it
+    PW = "maint-pw-123"
+    svc.ensure_admin(PW)
+    with svc.tx() as conn:
+        svc.create_user(conn, "mgr-b", PW, Role.MANAGER, [])
+    svc.start()
+    try:
+        c = httpx.Client(base_url=svc.url, timeout=30)
+        tok = {u: c.post("/api/v1/token", data={"username": u, "password": PW}).json()["access_token"]
+               for u in ("admin", "mgr-b")}  # fmt: skip
+        got = c.get("/api/v1/farms/farm-a/maintenance", headers={"Authorization": f"Bearer {tok['admin']}"}).json()
+        (f,) = got
+        assert f["code"] == "FAN_DERATE" and f["raised_at"] == DAY0 + 39 * 3600.0
+        assert f["detail"]["derate"] == pytest.approx(0.2, abs=1e-9) and f["status"] == "open"
+        assert c.get("/api/v1/farms/farm-a/maintenance", headers={"Authorization": f"Bearer {tok['mgr-b']}"}
+                     ).status_code == 404  # fmt: skip
+        c.close()
+    finally:
+        svc.stop()

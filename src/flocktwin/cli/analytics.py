@@ -40,13 +40,14 @@ def bench_fan(
     clean: Annotated[int, typer.Option(min=0, max=50, help="Houses without.")] = 2,
     seed: Annotated[int, typer.Option(help="First house seed; the draws come from it too.")] = 21,
     days: Annotated[float, typer.Option(min=2.0, max=42.0, help="Days per house.")] = 3.0,
+    ekf: Annotated[bool, typer.Option("--ekf", help="Also run the edge's EKF: its theta_vent per house.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Fan performance loss (cloud/maintenance.py fan_derate) on injected derates of every
     fan's flow by 10-30 %: detection delay and the derate estimate's error."""
     from flocktwin.study.cloud_eval import evaluate_fan
 
-    _out(evaluate_fan(runs, clean, seed, days), json_out, "fan derate detection")
+    _out(evaluate_fan(runs, clean, seed, days, ekf=ekf), json_out, "fan derate detection")
 
 
 @bench_app.command("welfare-report")

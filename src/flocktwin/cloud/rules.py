@@ -341,7 +341,7 @@ def mortality_spike(
 
 # ----------------------------------------------------------------------------- analytics
 MAINTENANCE_CODES = ("SENSOR_DRIFT", "FAN_DERATE")
-MAINTENANCE_HOURS = 48  # history of the drift and fan findings (24-h reference and 6-h window inside) [h]
+MAINTENANCE_HOURS = 31  # the drift and fan findings judge the newest hours: 24-h reference + 6-h window + 1 [h]
 ANALYTICS_HOURS = 144  # history the hourly analytics read: the 54-h reference after an alarm of up to 48 h [h]
 
 

@@ -282,10 +282,15 @@ def _rule_spike_days(sheet: list[dict[str, Any]], birds: int) -> list[int]:
     return out
 
 
-def evaluate_fan(runs: int = 4, clean: int = 2, seed: int = 1, days: float = 3.0, start_day: float = 10.0) -> dict:
+def evaluate_fan(
+    runs: int = 4, clean: int = 2, seed: int = 1, days: float = 3.0, start_day: float = 10.0, ekf: bool = False
+) -> dict:
     """Fan-performance loss (``maintenance.fan_derate``) on ``runs`` testbed houses with every
     fan's free-air flow derated by a drawn 10-30 % from a drawn 30-48 h on, and ``clean``
-    houses without: detection delay and the derate estimate's error."""
+    houses without: detection delay and the derate estimate's error. With ``ekf``, each house
+    also runs the edge's 1-Hz EKF on the blueprint's parameters (as the MPC's estimator) and
+    its hourly ``theta_vent`` is summarised: range, and the median after the onset (a clean
+    house: after 36 h) less the median of the 24 h before."""
     from flocktwin.cloud.maintenance import fan_derate
 
     rng = np.random.default_rng(seed)
@@ -295,12 +300,19 @@ def evaluate_fan(runs: int = 4, clean: int = 2, seed: int = 1, days: float = 3.0
         inj = None
         if r < runs:
             inj = Injection("fan_derate", float(rng.uniform(30.0, 48.0)), 1.0 - float(rng.uniform(0.1, 0.3)))
-        run = run_house(seed + r, int(24 * days), inj, start_day=start_day)
-        f = fan_derate(run.stats, design)
+        run = run_house(seed + r, int(24 * days), inj, ekf=ekf, start_day=start_day)
+        f = fan_derate(run.stats, design, run.twin)
         row: dict[str, Any] = {"seed": seed + r, "derate": None if inj is None else 1.0 - inj.magnitude,
                                "start_h": None if inj is None else inj.start_h,
                                "found_h": None if f is None else f.t_detect / 3600.0,
                                "estimate": None if f is None else f.derate}  # fmt: skip
+        if run.twin:
+            tv = np.array([x["state"]["theta_vent"] for x in run.twin])
+            th = np.array([x["t"] for x in run.twin]) / 3600.0
+            on = 36.0 if inj is None else inj.start_h
+            before, after = tv[(th > on - 24) & (th <= on)], tv[th > on]
+            change = float(np.median(after) - np.median(before))
+            row["twin_theta_vent"] = {"min": float(tv.min()), "max": float(tv.max()), "change": change}
         if inj is None or f is None or f.t_detect < 3600.0 * inj.start_h:
             false += f is not None
         else:
