@@ -110,18 +110,18 @@ def store(tmp_path_factory):
     while gw.stats.hours < HOURS - 1e-6:
         gw.control_step()
     msgs = [decode(r.frame) for r in ob.pending(limit=1_000_000)]
-    ob.close()
-    del house, gw  # the retraining below sees the store only
+    edge = {"gw": gw, "outbox": ob}  # kept for the round trip; retrain() sees the store only
     settings = CloudSettings(store=str(tmp / "cloud.db"), broker=None, escalation_tick_s=0, twin_sync=False)
     svc = CloudService(settings, clock=SimClock(start=T0 + HOURS * 3600.0), default_design=cfg.design_view())
     svc.open()
     assert svc.ingest_many(msgs) == len(msgs)
-    yield svc, tmp, cfg.design_view()
+    yield svc, tmp, cfg.design_view(), edge
     svc.stop()
+    ob.close()
 
 
 def test_windows_come_from_the_store_and_match_the_edge_statistics(store):
-    svc, _tmp, design = store
+    svc, _tmp, design, _edge = store
     with svc.engine.connect() as conn:
         fw = retrain.farm_windows(conn, "farm-a", design, 0.0, 2e9)
         snaps = conn.execute(
@@ -149,7 +149,7 @@ def test_windows_come_from_the_store_and_match_the_edge_statistics(store):
 
 
 def test_retrain_registers_a_version_and_builds_its_update(store):
-    svc, tmp, _design = store
+    svc, tmp, _design, edge = store
     now = T0 + HOURS * 3600.0
     res = retrain.retrain(svc.engine, tmp / "registry", now, ["farm-a"], epochs=1, min_windows=8)
     (r,) = res
@@ -162,6 +162,18 @@ def test_retrain_registers_a_version_and_builds_its_update(store):
     assert up.version == 1 and up.sha256 == rec.sha256 == hashlib.sha256(up.weights).hexdigest()
     net = net_from_bytes(up.weights)
     assert np.array_equal(net.W1, reg.load(1).W1) and net.meta["source"] == "cloud store"
+    # the round trip: the update reaches the edge, which decides on its own recent hours,
+    # and its decision reaches the cloud store as an event
+    edge["gw"].on_message(up)
+    new = [m for m in (decode(r.frame) for r in edge["outbox"].pending(limit=1_000_000)) if m.stream == "events"]
+    (ev,) = [m for m in new if m.code.startswith("RESIDUAL_")]
+    assert ev.code in ("RESIDUAL_ACTIVATED", "RESIDUAL_REJECTED") and ev.detail["version"] == 1
+    assert np.isfinite(ev.detail["candidate_loss"]) and np.isfinite(ev.detail["active_loss"])
+    assert svc.ingest_many(new) >= 1  # the decision is new to the store
+    with svc.engine.connect() as conn:
+        codes = [json.loads(b)["code"] for b in conn.execute(sa.select(db.records.c.body).where(
+            db.records.c.stream == "events")).scalars()]  # fmt: skip
+    assert ev.code in codes
     # a second run registers version 2 over the same data
     assert (
         retrain.retrain(svc.engine, tmp / "registry", now + 1, ["farm-a"], epochs=1, min_windows=8)[0].version.version
@@ -170,7 +182,7 @@ def test_retrain_registers_a_version_and_builds_its_update(store):
 
 
 def test_schedule_is_weekly_on_the_injected_clock(store, monkeypatch):
-    _svc, tmp, _design = store
+    _svc, tmp, _design, _edge = store
     sch = retrain.RetrainSchedule(tmp / "registry")
     newest = sch.newest_created()
     assert newest is not None
@@ -179,7 +191,7 @@ def test_schedule_is_weekly_on_the_injected_clock(store, monkeypatch):
 
 
 def test_service_hook_runs_when_due(store, monkeypatch):
-    svc, tmp, _design = store
+    svc, tmp, _design, _edge = store
     calls = []
     monkeypatch.setattr(retrain, "retrain", lambda *a, **k: calls.append(a[2]) or [])
     svc.settings = svc.settings.model_copy(update={"model_registry": str(tmp / "hook")})
@@ -191,7 +203,7 @@ def test_service_hook_runs_when_due(store, monkeypatch):
 
 
 def test_unknown_farm_and_missing_torch_are_one_line(store, monkeypatch):
-    svc, tmp, _design = store
+    svc, tmp, _design, _edge = store
     with pytest.raises(retrain.RetrainError, match=r"no edge twin snapshots .*farm-x"):
         retrain.retrain(svc.engine, tmp / "registry", T0, ["farm-x"])
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch raises ImportError
@@ -204,7 +216,7 @@ def test_cli_retrain(store):
 
     from flocktwin.cli import app
 
-    svc, tmp, _design = store
+    svc, tmp, _design, _edge = store
     db_path = svc.settings.store
     args = [
         "cloud",
