@@ -79,8 +79,8 @@ def test_report_html_and_reproducible_pdf(served):
 def test_archived_report_is_listed_and_downloaded_as_made(served):
     _, c, tok, fid = served
     hdr = {"Authorization": f"Bearer {tok['admin']}"}
-    assert c.post(f"/api/v1/farms/farm-a/flocks/{fid}/reports", headers={"Authorization": f"Bearer {tok['vet-a']}"}
-                  ).status_code == 403  # fmt: skip  (read-only role)
+    vet = {"Authorization": f"Bearer {tok['vet-a']}"}
+    assert c.post(f"/api/v1/farms/farm-a/flocks/{fid}/reports", headers=vet).status_code == 403  # read-only role
     made = c.post(f"/api/v1/farms/farm-a/flocks/{fid}/reports", headers=hdr)
     assert made.status_code == 201
     rid = made.json()["id"]
