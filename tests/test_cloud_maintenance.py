@@ -146,3 +146,26 @@ def test_findings_become_maintenance_alerts_listed_by_the_api(tmp_path):
         c.close()
     finally:
         svc.stop()
+
+
+def test_heat_recovery_ventilators_take_their_share_first():
+    """With two HRVs (2.8 m³/s) in the blueprint, a heated house's 3 side-wall fans' worth of
+    command runs only the fans beyond the HRVs' flow; theta_fan is judged on those."""
+    from flocktwin.cloud.maintenance import _hrv_share, fan_theta
+    from flocktwin.config import load_preset
+
+    base = load_preset("default").design_view()
+    eq = base.equipment.model_copy(update={"hrv": base.equipment.hrv.model_copy(update={"count": 2})})
+    design = base.model_copy(update={"equipment": eq})
+    sw = eq.sidewall_fans
+    heated = {"temp_1": {"mean": 22.0}, "t_out": {"mean": 0.0}}
+    q = sw.count * sw.free_air_flow_m3_s
+    assert _hrv_share(design, heated, 0.5, 0.0) == pytest.approx(0.5 - 2.8 / q)
+    assert _hrv_share(design, {"temp_1": {"mean": 22.0}, "t_out": {"mean": 21.5}}, 0.5, 0.0) == 0.5  # no recovery
+    assert _hrv_share(design, heated, 0.5, 0.2) == 0.5  # tunnel mode: the HRVs stand still
+    # the fans' own share runs one whole fan: the same house reads the same theta_fan as one fan
+    hours = _fan_hours(lambda h: 0.9, hours=3)
+    for r in hours:
+        r["signals"].update(heated)
+        r["signals"]["pos_fan_sidewall"]["mean"] = 100.0 * (1.0 / sw.count + 2.8 / q)
+    np.testing.assert_allclose(fan_theta(hours, design)[1], 0.9, rtol=1e-9)

@@ -176,7 +176,9 @@ def fan_theta(stats: list[dict[str, Any]], design: Any) -> tuple[np.ndarray, np.
     """(hour end times [s], theta_fan per hour [-]; NaN without fans running or pressure):
     the flow through the openings at the hour's mean static pressure over the datasheet fan
     flow at the hour's mean positions. The house's leakage is not in the blueprint and is
-    left out, so theta_fan reads low by the leakage's share; it is judged against itself."""
+    left out, so theta_fan reads low by the leakage's share; it is judged against itself.
+    Heat-recovery ventilators in the blueprint take their share of the side-wall command
+    first (``_hrv_share``)."""
     eq = design.equipment
     sw, tu, inl, pads = eq.sidewall_fans, eq.tunnel_fans, eq.inlets, eq.pads
     pad_k = pads.pressure_drop_pa / pads.design_face_velocity_m_s**2 if pads.area_m2 > 0 else 0.0
@@ -189,6 +191,7 @@ def fan_theta(stats: list[dict[str, Any]], design: Any) -> tuple[np.ndarray, np.
             continue
         dp = abs(float(g["static_pressure"]))
         fsw, ftu, fin = (float(g[n]) / 100.0 for n in ("pos_fan_sidewall", "pos_fan_tunnel", "pos_inlet"))
+        fsw = _hrv_share(design, r["signals"], fsw, ftu)
         q_fan = fan_group_flow(fsw, sw.count, sw.free_air_flow_m3_s, sw.shutoff_pressure_pa, sw.min_speed, dp)
         q_fan += fan_group_flow(ftu, tu.count, tu.free_air_flow_m3_s, tu.shutoff_pressure_pa, tu.min_speed, dp)
         k_open = fin * inl.count * inl.area_each_m2 * inl.discharge_coefficient * math.sqrt(2.0 / RHO_AIR)
@@ -200,6 +203,22 @@ def fan_theta(stats: list[dict[str, Any]], design: Any) -> tuple[np.ndarray, np.
             continue
         th[k] = k_open * math.sqrt(dp) / q_fan
     return t, th
+
+
+def _hrv_share(design: Any, signals: dict[str, Any], fsw: float, ftu: float) -> float:
+    """The side-wall share the fans themselves run: heat-recovery ventilators (balanced: no
+    pressure) take the first part of the commanded flow, up to their capacity, while the
+    house is heated (no tunnel, outdoors more than 1 K colder than the house's hour mean),
+    as the blueprint's HRV rule says."""
+    hrv, sw = design.equipment.hrv, design.equipment.sidewall_fans
+    if hrv.count <= 0 or ftu > 0.0 or fsw <= 0.0:
+        return fsw
+    ts = [float(s["mean"]) for n, s in signals.items() if n.startswith("temp_") and s.get("mean") is not None]
+    t_out = signals.get("t_out", {}).get("mean")
+    if not ts or t_out is None or not float(t_out) < float(np.mean(ts)) - 1.0:
+        return fsw
+    q_fans = sw.count * sw.free_air_flow_m3_s
+    return max(fsw - min(fsw * q_fans, hrv.count * hrv.flow_m3_s) / q_fans, 0.0)
 
 
 def fan_derate(
