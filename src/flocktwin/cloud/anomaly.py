@@ -320,5 +320,6 @@ class AnomalyDetector:
 
 TITLES = {
     "NH3_RISE": ("major", "NH3 rising faster than the flock's trend"),
-    "ACTIVITY_DROP": ("major", "bird activity (CO2 production) below the flock's trend"),
+    # minor: its precision on the testbed is low (docs/cloud.md), a prompt to look, not an alarm
+    "ACTIVITY_DROP": ("minor", "bird activity (CO2 production) below the flock's trend"),
 }

@@ -19,8 +19,8 @@ Rules on the measurements (limits from the farm's blueprint, ``design.welfare``)
   0.5 K inside the band;
 - ``MORTALITY_SPIKE`` (major): a day's dead and culled birds on the daily sheet above
   both 0.1 % of the birds alive and three times the median of the seven days before;
-- the anomaly detectors (``anomaly.py``): ``NH3_RISE``, ``ACTIVITY_DROP`` (major) and
-  ``MORTALITY_ANOMALY`` (major), against the flock's own recent baseline;
+- the anomaly detectors (``anomaly.py``): ``NH3_RISE`` (major), ``ACTIVITY_DROP`` (minor)
+  and ``MORTALITY_ANOMALY`` (major), against the flock's own recent baseline;
 - maintenance (``maintenance.py``): ``SENSOR_DRIFT`` (minor, per sensor) and
   ``FAN_DERATE`` (major), cleared by nothing but an acknowledgement and repair
   (``GET /farms/{farm}/maintenance`` lists them).
