@@ -30,9 +30,12 @@ def _config(preset: str, config: Path | None, overrides: dict[str, Any]) -> Hous
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from exc
     src = cfg.weather.source
-    if src not in ("greensboro", "miami", "synthetic") and not Path(src).is_file():
+    from flocktwin.testbed.weather import PVLIB_TMY
+
+    named = (*PVLIB_TMY, "synthetic")
+    if src not in named and not Path(src).is_file():
         console.print(
-            f"[red]error:[/red] weather.source: no weather file at {src!r} (or use 'greensboro', 'miami', 'synthetic')"
+            f"[red]error:[/red] weather.source: no weather file at {src!r} (or use {', '.join(map(repr, named))})"
         )
         raise typer.Exit(2)
     return cfg

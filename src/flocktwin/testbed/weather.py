@@ -84,6 +84,7 @@ class Weather:
 PVLIB_TMY = {
     "greensboro": "723170TYA.CSV",  # Greensboro NC, TMY3 USAF 723170
     "miami": "12839.tm2",  # Miami FL, TMY2 WBAN 12839
+    "sandpoint": "703165TY.csv",  # Sand Point AK, TMY3 USAF 703165 (cold, maritime)
 }
 
 
