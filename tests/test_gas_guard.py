@@ -34,8 +34,7 @@ def test_agreeing_sensors_within_their_datasheet_never_trigger():
     # offsets at the datasheet's +-accuracy, of opposite sign (the widest honest pair), noise 0.3
     _feed(g, truth + ACC + rng.normal(0, 0.3, n), truth - ACC + rng.normal(0, 0.3, n))
     assert g.events == [] and not g.active
-    x = np.full(T.NX, 1.0)
-    assert g.bound(x) is x
+    assert g.margin(np.full(T.NX, 1.0)) == 0.0
 
 
 def test_a_drifting_sensor_raises_one_event_when_the_analytic_lag_says():
@@ -54,14 +53,14 @@ def test_a_drifting_sensor_raises_one_event_when_the_analytic_lag_says():
     expected = 3600.0 + thr / rate + TAU_S + SUSTAIN_S
     # 2 min: the lag is exactly tau only once the ramp has run for several tau (here 6)
     assert g.events[0].t_s == pytest.approx(expected, abs=120.0)
-    # the welfare constraint sees the higher reading, not the EKF's average of the two
+    # the welfare bound is tightened by the higher reading's excess over the estimate (an EKF
+    # that averaged the two), not left at the average
     x = np.full(T.NX, 1.0)
     x[T.X_NH3] = 9.0
-    assert g.bound(x)[T.X_NH3] == pytest.approx(15.0, abs=1e-6)
-    assert x[T.X_NH3] == 9.0  # the estimator's own state is not touched
-    # a state already above both readings is never lowered
+    assert g.margin(x) == pytest.approx(15.0 - 9.0, abs=1e-6)
+    # an estimate already above both readings is never loosened
     x[T.X_NH3] = 30.0
-    assert g.bound(x)[T.X_NH3] == 30.0
+    assert g.margin(x) == 0.0
 
 
 def test_agreement_ends_the_event_with_hysteresis():
@@ -105,4 +104,4 @@ def test_guards_only_where_a_gas_has_exactly_two_sensors():
     groups = {"nh3_": (design.sensors.nh3.accuracy, T.X_NH3), "co2_": (design.sensors.co2.accuracy, T.X_CO2)}
     got = guards_for(names, groups)
     assert sorted(g.channels for g in got) == [("co2_1", "co2_2"), ("nh3_1", "nh3_2")]
-    assert guards_for(names + ["nh3_3"], groups)[0].channels == ("co2_1", "co2_2")
+    assert guards_for([*names, "nh3_3"], groups)[0].channels == ("co2_1", "co2_2")

@@ -4,10 +4,11 @@ With two sensors of one gas, a drift on either cannot be told from the other: th
 third to vote, and the EKF's consistency check needs three (twin/ekf.py). Averaging the two
 would hide half the drift of a sensor that reads low. So while the two disagree by more
 than their datasheet allows, the welfare constraint is held against the higher reading
-(the estimate is raised to it, never lowered), and a maintenance event names both
-channels. The disagreement is judged on each channel's slow mean (exponential, ``tau_s``),
-must last ``sustain_s`` to raise the event, and ends with hysteresis (half the threshold
-for ``sustain_s``), so that noise and one-off spikes do neither.
+(the bound is tightened by that reading's excess over the estimate, never loosened), and
+a maintenance event names both channels. The disagreement is judged on each channel's
+slow mean (exponential, ``tau_s``), must last ``sustain_s`` to raise the event, and ends
+with hysteresis (half the threshold for ``sustain_s``), so that noise and one-off spikes
+do neither.
 
 Pure step function (:func:`guard_step`) plus a thin stateful class (:class:`TwoSensorGuard`).
 """
@@ -99,14 +100,16 @@ class TwoSensorGuard:
             code = "GAS_SENSORS_DISAGREE" if self.active else "GAS_SENSORS_AGREE"
             self.events.append(GuardEvent(t_s=t, code=code, channels=self.channels, difference=float(diff)))
 
-    def bound(self, x: np.ndarray) -> np.ndarray:
-        """The state for the welfare constraint: this gas raised to the higher slow mean
-        while the two disagree (a copy; the estimator's own state is not touched)."""
+    def margin(self, x: np.ndarray) -> float:
+        """How far the welfare bound of this gas is tightened over the whole horizon: the
+        higher slow mean's excess over the estimate while the two disagree, else 0. [unit]
+
+        A margin on the bound, not a raised initial state: the twin's emission estimate
+        follows the averaged sensors, so a raised state alone would decay back within the
+        horizon and the constraint would bind on nothing."""
         if not self.active:
-            return x
-        out = x.copy()
-        out[self.state_index] = max(out[self.state_index], float(self.mean.max()))
-        return out
+            return 0.0
+        return max(float(self.mean.max()) - float(x[self.state_index]), 0.0)
 
 
 def guards_for(names: list[str], groups: dict[str, tuple[float, int]]) -> list[TwoSensorGuard]:

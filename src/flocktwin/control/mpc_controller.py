@@ -157,8 +157,9 @@ class MPCController(Controller):
             vals = np.array([[y[n] for n in names]])
             self.observe(Measurements(names=tuple(names), t=np.array([t_s]), values=vals))
         x0 = self.estimator.state
-        for g in self.gas_guards:  # two sensors of a gas that disagree: the higher one binds
-            x0 = g.bound(x0)
+        margins = {g.state_index: g.margin(x0) for g in self.gas_guards}  # the higher of two sensors binds
+        self.state.nh3_margin_ppm = margins.get(T.X_NH3, 0.0)
+        self.state.co2_margin_ppm = margins.get(T.X_CO2, 0.0)
         d, _Xn, plan_used = self.stage_data(t_s, x0)
         sol = self.policy.solve(d, x0, self.state)
         self.last_solution = sol

@@ -43,6 +43,10 @@ class PolicyState:
     U_seq: np.ndarray | None = None
     w_last: np.ndarray = field(default_factory=lambda: np.zeros(T.NW))
     forecast_issued_s: float | None = None
+    # tightening of the NH3 / CO2 bounds over the whole horizon (the two-sensor gas rule:
+    # the higher reading's excess over the estimate) [ppm]
+    nh3_margin_ppm: float = 0.0
+    co2_margin_ppm: float = 0.0
 
 
 # the published chill rule's constants (standards.wind_chill), folded in by numba
@@ -329,8 +333,8 @@ class MpcPolicy:
             ref=refs,
             t_lo=lo,
             t_hi=hi,
-            nh3_max=const["nh3_max"],
-            co2_max=const["co2_max"],
+            nh3_max=const["nh3_max"] - state.nh3_margin_ppm if state.nh3_margin_ppm > 0 else const["nh3_max"],
+            co2_max=const["co2_max"] - state.co2_margin_ppm if state.co2_margin_ppm > 0 else const["co2_max"],
             rh_max=const["rh_max"],
             u_lo=const["u_lo"],
             u_hi=u_hi,
