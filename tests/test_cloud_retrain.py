@@ -164,10 +164,15 @@ def test_retrain_registers_a_version_and_builds_its_update(store):
     assert np.array_equal(net.W1, reg.load(1).W1) and net.meta["source"] == "cloud store"
     # the round trip: the update reaches the edge, which decides on its own recent hours,
     # and its decision reaches the cloud store as an event
-    edge["gw"].on_message(up)
+    gw = edge["gw"]
+    gw.on_message(up)
+    while gw.models.pending is not None:  # the edge compares on hours recorded after the offer
+        gw.control_step()
     new = [m for m in (decode(r.frame) for r in edge["outbox"].pending(limit=1_000_000)) if m.stream == "events"]
-    (ev,) = [m for m in new if m.code.startswith("RESIDUAL_")]
-    assert ev.code in ("RESIDUAL_ACTIVATED", "RESIDUAL_REJECTED") and ev.detail["version"] == 1
+    codes = [m.code for m in new if m.code.startswith("RESIDUAL_")]
+    assert codes[0] == "RESIDUAL_DEFERRED" and len(codes) == 2
+    (ev,) = [m for m in new if m.code in ("RESIDUAL_ACTIVATED", "RESIDUAL_REJECTED")]
+    assert ev.detail["version"] == 1 and ev.detail["hours_compared"] == 6
     assert np.isfinite(ev.detail["candidate_loss"]) and np.isfinite(ev.detail["active_loss"])
     assert svc.ingest_many(new) >= 1  # the decision is new to the store
     with svc.engine.connect() as conn:

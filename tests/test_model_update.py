@@ -196,13 +196,24 @@ def run_hours(gw: EdgeGateway, hours: float) -> None:
 
 
 def events(ob: Outbox) -> list[Event]:
-    return [m for m in (decode(r.frame) for r in ob.pending(limit=10_000)) if isinstance(m, Event)]
+    """The gateway's model decisions in the outbox, oldest first."""
+    evs = [m for m in (decode(r.frame) for r in ob.pending(limit=100_000)) if isinstance(m, Event)]
+    return sorted((e for e in evs if e.code.startswith("RESIDUAL_")), key=lambda e: e.seq)
+
+
+def offer_and_wait(gw: EdgeGateway, ob: Outbox, msg: ParameterUpdate) -> Event:
+    """Offer ``msg``, check it is deferred, run the hours the edge compares on (recorded
+    after the offer), and return its decision."""
+    gw.on_message(msg)
+    assert events(ob)[-1].code == "RESIDUAL_DEFERRED"
+    run_hours(gw, gw.models.min_hours)
+    return events(ob)[-1]
 
 
 @pytest.fixture(scope="module")
 def edge(tmp_path_factory):
     """A gateway that has run 5 h on the hybrid plant (4 closed hours of recent data after
-    the first, whose start state the twin lacks)."""
+    the first, whose start state the twin lacks); it compares offers on 4 hours."""
     from flocktwin.twin.params import nominal_params
 
     tmp = tmp_path_factory.mktemp("edge")
@@ -215,7 +226,7 @@ def edge(tmp_path_factory):
     return gw, ob
 
 
-def test_hash_mismatch_refused_and_deferred_until_enough_recent_data(edge):
+def test_hash_mismatch_refused_at_once(edge):
     gw, ob = edge
     p_before = gw.ctl.p.copy()
     gw.on_message(offer(TRUE, 1, sha="0" * 64))
@@ -227,14 +238,13 @@ def test_hash_mismatch_refused_and_deferred_until_enough_recent_data(edge):
 
 def test_worse_candidate_rejected_better_activated_and_ekf_runs_it(edge):
     gw, ob = edge
-    gw.on_message(offer(bias_net(-1.5, -0.3), 2))  # the correction reversed: worse than physics
-    rej = events(ob)[-1]
+    rej = offer_and_wait(gw, ob, offer(bias_net(-1.5, -0.3), 2))  # the correction reversed
     assert rej.code == "RESIDUAL_REJECTED" and rej.detail["version"] == 2
     assert rej.detail["candidate_loss"] > rej.detail["active_loss"]
+    assert rej.detail["hours_compared"] == gw.models.min_hours  # only hours recorded after the offer
     assert gw.models.residual.active is None and gw.ctl.p.shape == (T.NP,)
 
-    gw.on_message(offer(TRUE, 3))
-    act = events(ob)[-1]
+    act = offer_and_wait(gw, ob, offer(TRUE, 3))
     assert act.code == "RESIDUAL_ACTIVATED" and act.detail["version"] == 3 and act.detail["active_version"] == 3
     # the plant's own correction explains the data: its loss is below 30 % of the physics'
     # (sensor noise and the EKF's start states keep it above zero)
@@ -273,8 +283,8 @@ def test_rollback_restores_previous_parameters_bit_exactly(edge):
     p_phys = gw.ctl.p[: T.NP].copy()
     p_v3 = gw.ctl.p.copy()
     # a version that is no better than the active one stays out; v3 stays bit-identical
-    gw.on_message(offer(TRUE, 4))
-    assert events(ob)[-1].code == "RESIDUAL_REJECTED" and gw.ctl.p.tobytes() == p_v3.tobytes()
+    assert offer_and_wait(gw, ob, offer(TRUE, 4)).code == "RESIDUAL_REJECTED"
+    assert gw.ctl.p.tobytes() == p_v3.tobytes()
     gw.on_message(ParameterUpdate(farm="farm-a", update_id="rb-1", action="rollback"))
     ev = events(ob)[-1]
     assert ev.code == "RESIDUAL_ROLLED_BACK" and ev.detail["active_version"] is None

@@ -6,11 +6,12 @@ The cloud offers a registered version as the registry's ``.npz`` bytes with thei
 
 1. refuses an offer whose bytes do not hash to ``sha256``, that does not load as a
    network, or when the controller runs no twin (``RESIDUAL_REJECTED``);
-2. keeps the offer pending until :class:`RecentData` holds ``min_hours`` contiguous hours
-   (``RESIDUAL_DEFERRED``), then compares it with the active model
-   (:meth:`ActiveResidual.consider`: the training loss's data term over 1-h predictions
-   from the twin's own hourly estimates, context unknown) and activates it only if it is
-   more than ``margin`` better (``RESIDUAL_ACTIVATED``, else ``RESIDUAL_REJECTED``);
+2. keeps the offer pending (``RESIDUAL_DEFERRED``) until ``min_hours`` contiguous hours
+   have been recorded *after it arrived* (data the cloud has not trained on), then
+   compares it with the active model on those hours (:meth:`ActiveResidual.consider`:
+   the training loss's data term over 1-h predictions from the twin's own hourly
+   estimates, context unknown) and activates it only if it is more than ``margin`` better
+   (``RESIDUAL_ACTIVATED``, else ``RESIDUAL_REJECTED``);
 3. on activation hands the hybrid parameter vector to the controller's estimator, EKF and
    MPC (:func:`apply_params`), keeping the previous version for a rollback
    (``action='rollback'``, ``RESIDUAL_ROLLED_BACK``), which restores the previous vector
@@ -87,21 +88,28 @@ class RecentData:
 
     def __init__(self, max_hours: int = 24) -> None:
         self.hours: deque[RecentHour] = deque(maxlen=max_hours)
+        self.added = 0  # hours added since the start (a clock for "recorded after")
 
     def add(self, hour: RecentHour, t_first: float, sample_s: float = 1.0) -> None:
         if self.hours and abs(t_first - self.hours[-1].t_end - sample_s) > 0.5 * sample_s + 1e-6:
             log.info("recent data: a gap of %.0f s; the buffer starts again", t_first - self.hours[-1].t_end)
             self.hours.clear()
         self.hours.append(hour)
+        self.added += 1
 
     def __len__(self) -> int:
         return len(self.hours)
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(X_start, U, W, Y) per minute for :func:`flocktwin.twin.registry.recent_loss`:
-        X_start holds each hour's start estimate on its 60 rows (only the hours' first rows
-        are prediction origins, at ``stride`` 60)."""
-        hs = list(self.hours)
+    def fresh(self, since: int) -> int:
+        """Contiguous hours held that were added after the ``added`` count ``since``."""
+        return min(self.added - since, len(self.hours))
+
+    def arrays(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(X_start, U, W, Y) per minute of the ``last`` hours (all: None) for
+        :func:`flocktwin.twin.registry.recent_loss`: X_start holds each hour's start
+        estimate on its 60 rows (only the hours' first rows are prediction origins, at
+        ``stride`` 60)."""
+        hs = list(self.hours)[-last:] if last else list(self.hours)
         X = np.concatenate([np.repeat(h.x0[None], h.U.shape[0], axis=0) for h in hs])
         return (
             X,
@@ -156,9 +164,10 @@ class ModelUpdater:
         self.min_hours, self.margin = min_hours, margin
         self.recent = RecentData(max_hours)
         self.residual = ActiveResidual()
-        self.pending: tuple[ParameterUpdate, ResidualNet] | None = None
+        self.pending: tuple[ParameterUpdate, ResidualNet, int] | None = None  # offer, net, hours at arrival
         self._x_prev: np.ndarray | None = None
         self._p_phys: np.ndarray | None = None
+        self._compared = 0  # hours the last comparison ran on
 
     # ------------------------------------------------------------------ the twin
     def _twin(self) -> bool:
@@ -187,10 +196,10 @@ class ModelUpdater:
         elif self._x_prev is not None:
             self.recent.hours.clear()  # a short hour breaks the contiguity
         self._x_prev = x_end
-        if self.pending is not None and len(self.recent) >= self.min_hours:
-            msg, net = self.pending
+        if self.pending is not None and self.recent.fresh(self.pending[2]) >= self.min_hours:
+            msg, net, since = self.pending
             self.pending = None
-            self._decide(msg, net)
+            self._decide(msg, net, self.recent.fresh(since))
 
     # ------------------------------------------------------------------ messages
     def on_update(self, msg: ParameterUpdate) -> None:
@@ -212,14 +221,11 @@ class ModelUpdater:
         except (ValueError, KeyError, TypeError, OSError, zipfile.BadZipFile) as exc:
             self._reject(msg, f"weights do not load as a residual network: {exc}")
             return
-        if len(self.recent) < self.min_hours:
-            if self.pending is not None:
-                self._reject(self.pending[0], f"superseded by version {msg.version} before evaluation")
-            self.pending = (msg, net)
-            detail = {"update_id": msg.update_id, "version": msg.version, "recent_hours": len(self.recent)}
-            self.emit("RESIDUAL_DEFERRED", PRIORITY, {**detail, "needs_hours": self.min_hours})
-            return
-        self._decide(msg, net)
+        if self.pending is not None:
+            self._reject(self.pending[0], f"superseded by version {msg.version} before evaluation")
+        self.pending = (msg, net, self.recent.added)
+        detail = {"update_id": msg.update_id, "version": msg.version, "recent_hours": len(self.recent)}
+        self.emit("RESIDUAL_DEFERRED", PRIORITY, {**detail, "needs_hours": self.min_hours})
 
     def _refusal(self, msg: ParameterUpdate) -> str | None:
         if msg.weights is None or msg.sha256 is None:
@@ -239,11 +245,13 @@ class ModelUpdater:
         log.warning("residual update %s (version %s) rejected: %s", msg.update_id, msg.version, reason)
         self._emit(ev, msg)
 
-    def _decide(self, msg: ParameterUpdate, net: ResidualNet) -> None:
+    def _decide(self, msg: ParameterUpdate, net: ResidualNet, hours: int) -> None:
         assert msg.version is not None
         p = self.physics()
+        recent = self.recent.arrays(hours)
+        self._compared = hours
         try:
-            ev = self.residual.consider(msg.version, net, p, self.recent.arrays(), _iso(self.now()), self.margin)
+            ev = self.residual.consider(msg.version, net, p, recent, _iso(self.now()), self.margin)
         except ValueError as exc:  # no finite comparison in the recent data
             self._reject(msg, str(exc))
             return
@@ -273,6 +281,7 @@ class ModelUpdater:
             "reason": ev.reason,
             "active_version": None if act is None else act[0],
             "recent_hours": len(self.recent),
+            "hours_compared": self._compared if ev.candidate_loss is not None else 0,
         }
         if msg is not None:
             detail |= {"update_id": msg.update_id, "sha256": msg.sha256}
