@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
-from collections.abc import Mapping
 
 import numpy as np
 import pytest
@@ -25,11 +24,10 @@ from flocktwin.cloud import db, retrain
 from flocktwin.cloud.service import CloudService
 from flocktwin.cloud.settings import CloudSettings
 from flocktwin.config import load_preset
-from flocktwin.control.estimator import TwinEstimator
-from flocktwin.control.rbc import ReferenceRBC
 from flocktwin.edge.gateway import EdgeGateway, GatewayConfig
 from flocktwin.edge.outbox import Outbox
 from flocktwin.edge.protocol import decode
+from flocktwin.study.retrain_eval import Offline, TwinRBC
 from flocktwin.testbed.house import make_house
 from flocktwin.testbed.weather_service import TestbedWeatherService
 from flocktwin.twin import layout as T
@@ -39,64 +37,6 @@ HOURS = 11  # 10 windows: each hour with a twin snapshot and the next one an hou
 T0 = 1.7e9
 
 
-class TwinRBC:
-    """The reference RBC with the blueprint EKF beside it (what soft sync sends)."""
-
-    def __init__(self) -> None:
-        self.inner = ReferenceRBC()
-        self.control_interval_s = self.inner.control_interval_s
-
-    def reset(self, context) -> None:
-        self.inner.reset(context)
-        self.estimator = TwinEstimator(context)
-
-    def observe(self, y) -> None:
-        self.estimator.observe(y)
-
-    @property
-    def ekf(self):
-        return self.estimator.ekf
-
-    @property
-    def obs(self):
-        return self.estimator.obs
-
-    @property
-    def p(self) -> np.ndarray:
-        return self.estimator.p
-
-    def twin_snapshot(self) -> np.ndarray:
-        return self.estimator.state
-
-    def step(self, t_s: float, y: Mapping[str, float]) -> dict[str, float]:
-        return self.inner.step(t_s, y)
-
-
-class NullTransport:
-    history_bytes = 0
-
-    def start(self, live) -> None: ...
-    def history_up(self) -> bool:
-        return False
-
-    def live_session(self) -> int:
-        return 0
-
-    def publish_record(self, rec) -> bool:
-        return False
-
-    def publish_live(self, msg) -> bool:
-        return False
-
-    def poll(self) -> list:
-        return []
-
-    def problem(self) -> str | None:
-        return "offline"
-
-    def close(self, death, timeout_s: float = 2.0) -> None: ...
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("retrain")
@@ -104,7 +44,7 @@ def store(tmp_path_factory):
     house = make_house(cfg)
     ws = TestbedWeatherService(house.oracle().weather(), np.random.default_rng(0))
     ob = Outbox(tmp / "edge.db")
-    gw = EdgeGateway(house, TwinRBC(), ob, NullTransport(), SimClock(start=T0), "farm-a", house.design,
+    gw = EdgeGateway(house, TwinRBC(), ob, Offline(), SimClock(start=T0), "farm-a", house.design,
                      GatewayConfig(), weather=ws)  # fmt: skip
     gw.start()
     while gw.stats.hours < HOURS - 1e-6:
