@@ -391,3 +391,25 @@ def test_half_an_hour_runs_and_less_than_a_step_is_refused(tmp_path):
     with pytest.raises(ValueError, match="shorter than one control interval"):
         gw2.run(0.01, speed=3600.0)
     assert math.isnan(gw2.steps.continuity()["pct"])
+
+
+def test_the_controllers_maintenance_events_reach_the_outbox_once(tmp_path):
+    from flocktwin.control.gas_guard import GuardEvent
+
+    class Flags(Hold):
+        """Hold, with a maintenance finding (as the MPC's gas rule records one) at 10 min."""
+
+        maintenance_events: list[GuardEvent] = []
+
+        def step(self, t_s, y):
+            if t_s >= 600 and not self.maintenance_events:
+                self.maintenance_events = [GuardEvent(600.0, "GAS_SENSORS_DISAGREE", ("nh3_1", "nh3_2"), 6.1)]
+            return super().step(t_s, y)
+
+    gw, _tr, _clock, ob = _gateway(tmp_path, controller=Flags())
+    gw.start()
+    gw.run(2.0, speed=3600.0)  # two hour closes: the event goes out at the first, not again
+    bodies = [decode(r.frame) for r in ob.pending(limit=1000)]
+    found = [b for b in bodies if getattr(b, "code", "") == "GAS_SENSORS_DISAGREE"]
+    assert len(found) == 1 and found[0].detail["channels"] == ["nh3_1", "nh3_2"]
+    assert found[0].detail["difference"] == pytest.approx(6.1)

@@ -305,6 +305,7 @@ class EdgeGateway:
         self._cmd: dict[str, float] = {}  # last command of each input
         self._field_hour = 0  # field events put into the outbox this hour
         self._field_suppressed: dict[str, int] = {}
+        self._maint_sent = 0  # controller maintenance events already in the outbox
         self._hmi_next = -math.inf
         all_names = [s.name for s in plant.spec.measurements]
         self.models = ModelUpdater(controller, all_names, weather, self._event, lambda: self.epoch + self.plant.t)
@@ -578,6 +579,10 @@ class EdgeGateway:
         if getattr(self.ctl, "ekf", None) is not None and span >= 3600.0 - self.interval:
             self._twin_record(float(t[-1]), full)
         self.models.on_hour(t, full)
+        maint = getattr(self.ctl, "maintenance_events", ())  # the controller's own findings (gas rule)
+        for e in maint[self._maint_sent :]:
+            self._event(e.code, 3, {"channels": list(e.channels), "difference": e.difference, "t_s": e.t_s})
+        self._maint_sent = len(maint)
         if self._field_suppressed:
             sup = dict(self._field_suppressed)
             self._event("FIELD_EVENTS_SUPPRESSED", 2, {"counts": sup, "cap_per_hour": self.cfg.field_events_per_hour})
