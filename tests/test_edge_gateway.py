@@ -399,7 +399,9 @@ def test_the_controllers_maintenance_events_reach_the_outbox_once(tmp_path):
     class Flags(Hold):
         """Hold, with a maintenance finding (as the MPC's gas rule records one) at 10 min."""
 
-        maintenance_events: list[GuardEvent] = []
+        def __init__(self) -> None:
+            super().__init__()
+            self.maintenance_events: list[GuardEvent] = []
 
         def step(self, t_s, y):
             if t_s >= 600 and not self.maintenance_events:
