@@ -222,7 +222,10 @@ def test_garbage_is_never_decoded():
 
     good = bytes.fromhex("0009 0000 0005 01 04 02 00d7")
     framer = _client_framer()
-    assert framer.handleFrame(b"\x00\x09\x12\x34" + good[4:], 1, 9) == (0, None)  # protocol id 0x1234
+    foreign = b"\x00\x09\x12\x34" + good[4:]  # protocol id 0x1234
+    used, pdu = framer.handleFrame(foreign, 1, 9)
+    # never decoded; pymodbus 3.16.1 left the bytes (0 used), 3.16.3 drops the frame whole
+    assert pdu is None and used in (0, len(foreign))
     with pytest.raises(ModbusIOException):
         framer.handleFrame(bytes.fromhex("0009 0000 0003 01 63 00"), 1, 9)  # function 0x63
     body = bytes.fromhex("01 04 04 000d 2f00")  # barn_time 86400 s, big word order
