@@ -66,6 +66,15 @@ def _control(path: Path | None):
         raise typer.Exit(2) from exc
 
 
+# the broker options the edge and the cloud share
+BrokerOpt = Annotated[
+    str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
+]
+CaFileOpt = Annotated[
+    Path | None,
+    typer.Option(help="CA certificate (PEM) that signed the mqtts:// broker's; default: the system's trust store."),
+]
+
 CONTROL_HELP = "TOML with [mpc], [planner], [tariff] tables for the MPC (see docs/mpc.md)."
 
 

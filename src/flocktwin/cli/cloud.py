@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from flocktwin.cli._app import _config, _emit, _stop_on_sigterm, app, bench_app, console
+from flocktwin.cli._app import BrokerOpt, CaFileOpt, _config, _emit, _stop_on_sigterm, app, bench_app, console
 
 DEFAULT_LISTEN = "127.0.0.1:8080"
 
@@ -63,13 +63,8 @@ app.add_typer(cloud_app, name="cloud")
 @cloud_app.callback(invoke_without_command=True)
 def cloud(
     ctx: typer.Context,
-    broker: Annotated[
-        str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
-    ] = "127.0.0.1:1883",
-    ca_file: Annotated[
-        Path | None,
-        typer.Option(help="CA certificate (PEM) that signed the mqtts:// broker's; default: the system's trust store."),
-    ] = None,
+    broker: BrokerOpt = "127.0.0.1:1883",
+    ca_file: CaFileOpt = None,
     store: Annotated[str, typer.Option(help="SQLite path or postgresql://… URL.")] = "flocktwin-cloud.db",
     listen: Annotated[
         str | None, typer.Option(help=f"HTTP HOST:PORT of the API and dashboard [default: {DEFAULT_LISTEN}].")

@@ -8,6 +8,8 @@ from typing import Annotated, Any
 import typer
 
 from flocktwin.cli._app import (
+    BrokerOpt,
+    CaFileOpt,
     _config,
     _stop_on_sigterm,
     app,
@@ -124,13 +126,8 @@ def edge(
             " farm's topics on it; see docs/edge-cloud.md)."
         ),
     ] = "farm-1",
-    broker: Annotated[
-        str, typer.Option(help="MQTT broker HOST:PORT, or mqtts://HOST:PORT for TLS (its certificate verified).")
-    ] = "127.0.0.1:1883",
-    ca_file: Annotated[
-        Path | None,
-        typer.Option(help="CA certificate (PEM) that signed the mqtts:// broker's; default: the system's trust store."),
-    ] = None,
+    broker: BrokerOpt = "127.0.0.1:1883",
+    ca_file: CaFileOpt = None,
     outbox: Annotated[
         Path, typer.Option(help="Durable outbox (SQLite); the Sparkplug bdSeq is kept beside it.")
     ] = Path("edge-outbox.db"),

@@ -164,10 +164,10 @@ def _train(
     return {"result": res, "windows": len(win)}
 
 
-def _summary(tr: dict) -> dict:
-    r = tr["result"]
+def train_summary(r, windows: int) -> dict:
+    """The figures of one training run (a ``TrainResult``) over ``windows`` windows."""
     return {
-        "windows": tr["windows"],
+        "windows": windows,
         "train_windows": r.n_train,
         "val_windows": r.n_val,
         "best_epoch": r.best_epoch,
@@ -176,6 +176,10 @@ def _summary(tr: dict) -> dict:
         "val_loss_best": r.net.meta["val_loss"],
         "seconds": r.seconds,
     }
+
+
+def _summary(tr: dict) -> dict:
+    return train_summary(tr["result"], tr["windows"])
 
 
 def run_hybrid(

@@ -44,7 +44,7 @@ import numpy as np
 
 from flocktwin.config.models import HouseConfig
 from flocktwin.study.hybrid import make_windows, train_residual
-from flocktwin.study.hybrid_eval import HORIZONS_MIN, VARIABLES, Recorded, calibrate, record, score
+from flocktwin.study.hybrid_eval import HORIZONS_MIN, VARIABLES, Recorded, calibrate, record, score, train_summary
 from flocktwin.twin import layout as T
 from flocktwin.twin.calibration import FIT_PARAMS
 from flocktwin.twin.residual import ResidualNet
@@ -100,19 +100,6 @@ def _windows(rec: Recorded, minutes: int, p: np.ndarray, extra: dict, birds: flo
     n = min(minutes, rec.U.shape[0])
     stride = 60 * max(1, int(np.ceil(n / 60.0 / max_windows)))
     return make_windows(rec.U[:n], rec.W[:n], rec.Y[:n], p, extra, birds, stride=stride)
-
-
-def _train_summary(res, windows: int) -> dict:
-    return {
-        "windows": windows,
-        "train_windows": res.n_train,
-        "val_windows": res.n_val,
-        "best_epoch": res.best_epoch,
-        "epochs_run": res.history[-1]["epoch"],
-        "val_loss_start": res.history[0]["val"],
-        "val_loss_best": res.net.meta["val_loss"],
-        "seconds": res.seconds,
-    }
 
 
 def case_name(days: float) -> str:
@@ -177,7 +164,7 @@ def run_transfer(
     res = train_residual(win, p_cal_a, rec_a1.heater_kw, epochs=epochs, seed=seed)
     net_a = res.net
     nets = {"source": net_a}
-    training = {"source": _train_summary(res, len(win))}
+    training = {"source": train_summary(res, len(win))}
     rec_a2 = record(_flock(cfg_a, seed + 1, 1, turnaround_days), test_hours, seed + 1, progress=prog("A2 (unseen)"))
     p_a2 = p_cal_a.copy()
     p_a2[list(SITE)] = rec_a2.p_nom[list(SITE)]
@@ -200,7 +187,7 @@ def run_transfer(
         w = _windows(rec_b1, round(d * 1440), p_tr_b1, extra, birds_b, max_windows)
         r = train_residual(w, p_tr_b1, rec_b1.heater_kw, epochs=epochs, seed=seed, init=net_0)
         nets[case_name(d)] = r.net
-        training[case_name(d)] = _train_summary(r, len(w))
+        training[case_name(d)] = train_summary(r, len(w))
         hybrids[case_name(d)] = r.net.attach(p_tr)
     score_b = score(rec_b2, rec_b2.p_nom, p_tr, extra, hybrids, birds_b, ekf=False)
     by_var = summarise(score_a, score_b, finetune_days)

@@ -262,14 +262,16 @@ def run_kernel(
         # house is heated; the side-wall fans deliver the rest of the commanded flow
         q_hrv = 0.0
         sw_run = pos[A_SW]
-        t_house = 0.0
-        for z in range(nz):
-            t_house += Z[TA, z] / nz
-        if P.hrv_q > 0.0 and pos[A_TU] <= 0.0 and t_out < t_house - 1.0 and pos[A_SW] > 0.0:
-            q_fans = P.sw_n * P.sw_q0
-            q_hrv = min(pos[A_SW] * q_fans, P.hrv_q)
-            sw_run = max(pos[A_SW] - q_hrv / q_fans, 0.0)
-        t_hrv = t_out + P.hrv_eff * (t_house - t_out)
+        t_hrv = t_out
+        if P.hrv_q > 0.0 and pos[A_TU] <= 0.0 and pos[A_SW] > 0.0:
+            t_house = 0.0
+            for z in range(nz):
+                t_house += Z[TA, z] / nz
+            if t_out < t_house - 1.0:
+                q_fans = P.sw_n * P.sw_q0
+                q_hrv = min(pos[A_SW] * q_fans, P.hrv_q)
+                sw_run = max(pos[A_SW] - q_hrv / q_fans, 0.0)
+                t_hrv = t_out + P.hrv_eff * (t_house - t_out)
 
         # --- airflow network (re-solved only when an actuator moved)
         if fc[FC_VALID] == 0.0 or fc[FC_SW] != sw_run or fc[FC_TU] != pos[A_TU] or fc[FC_IN] != pos[A_IN]:
